@@ -166,7 +166,7 @@ class WeightsFeeder:
         self.stale = 0
         self.unfit = 0
         self._pool: list[Agent] = []
-        self._pool_hidden: tuple[int, ...] = ()
+        self._pool_arch: tuple = ()
         self._sub = transport.subscribe(keys.weights(run), self.inbox.on_sample)
         self._thread = threading.Thread(target=self._run, name="ppor-actor-weights", daemon=True)
         self._thread.start()
@@ -225,11 +225,11 @@ class WeightsFeeder:
     def _agent_with(self, w: Weights) -> Agent:
         """An Agent holding `w`: a pooled one the loop no longer uses, refilled in place
         (0.1 ms) rather than a new one (3 ms of GIL-holding init), once the pool is full."""
-        from ppor.learner.weights import hidden_of, load_weights, weights_to_agent
+        from ppor.learner.weights import architecture_of, load_weights, weights_to_agent
 
-        hidden = hidden_of(w)
-        if hidden != self._pool_hidden:
-            self._pool, self._pool_hidden = [], hidden
+        arch = architecture_of(w)
+        if arch != self._pool_arch:
+            self._pool, self._pool_arch = [], arch
         busy = self.slot.in_use()
         free = next((a for a in self._pool if all(a is not b for b in busy)), None)
         if free is None:

@@ -18,7 +18,6 @@ import typer
 from ppor.bench.common import report
 from ppor.errors import PporError
 from ppor.learner.checkpoint import buffer_from_state, load_checkpoint
-from ppor.learner.networks import Agent
 from ppor.learner.trainer import RunSpec
 from ppor.learner.variants import evaluate_buffer
 from ppor.replay.buffer import ReplayBuffer
@@ -40,7 +39,7 @@ def command(
     buffer_from_state(buf, st["buffer"])
     flat = buf.flat()
     obs_dim, act_dim = flat.obs.shape[1], flat.actions.shape[1]
-    agent = Agent(obs_dim, act_dim, spec.config.hidden)
+    agent = spec.config.build_agent(obs_dim, act_dim)
     agent.load_state_dict(st["agent"])
     logp, values, end_values = evaluate_buffer(agent, flat)
     rows, out = [], {"bench": "ess", "run": str(run), "size": len(buf), "horizons": {}}

@@ -38,7 +38,7 @@ def command(
     from ppor.learner.commands import build_config
     from ppor.service.run import Service, ServicePlan
 
-    _, cfg = build_config("ur5-sim", variant, None, {}, {})
+    _, cfg = build_config("ur5-sim", variant, None)
     folder = out or Path(tempfile.mkdtemp(prefix="ppor-bench-service-"))
     plan = ServicePlan(
         env="ur5-sim", variant=variant, steps=10**9, clock=clock, out=folder,

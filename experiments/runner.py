@@ -15,14 +15,23 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ppor.errors import PporError
+from ppor.experiments.peers import PEERS, require_sb3
 
-VARIANT_PRESETS = {"ppo10": "ppo10", "ppo30": "ppo30", "replay": "replay"}
+# Base variant -> the preset of each env family ("fetch-" or "ur5-" + this).
+VARIANT_PRESETS = {
+    "ppo10": "ppo10",
+    "ppo30": "ppo30",
+    "ppo9": "ppo9",
+    "replay": "replay",
+    "replay-literal": "replay-literal",
+}
+BASES = (*VARIANT_PRESETS, *PEERS)
 
 
 @dataclass(frozen=True)
 class VariantSpec:
-    """``label`` names the curve; ``base`` is ppo10, ppo30 or replay; ``extra`` are more
-    ``ppor train`` flags (e.g. ``replay-kl=replay --off-target-kl 0.05``)."""
+    """``label`` names the curve; ``base`` is one of BASES; ``extra`` are more ``ppor train``
+    flags (e.g. ``replay-kl=replay --off-target-kl 0.05``)."""
 
     label: str
     base: str
@@ -48,14 +57,24 @@ class RunPlan:
 
     @property
     def algo(self) -> str:
-        return "replay" if self.variant.base == "replay" else "ppo"
+        return "replay" if self.variant.base.startswith("replay") else "ppo"
 
 
 def preset_for(env: str, variant: str) -> str:
     if variant not in VARIANT_PRESETS:
-        raise PporError(f"unknown experiment variant {variant!r} (choose ppo10, ppo30, replay)")
+        raise PporError(f"unknown experiment variant {variant!r} (choose from {', '.join(BASES)})")
     family = "ur5" if env.startswith("ur5") else "fetch"
     return f"{family}-{VARIANT_PRESETS[variant]}"
+
+
+def check_variant(env: str, v: VariantSpec) -> None:
+    """Refuse an unknown base, a peer without SB3, or flags a peer cannot take."""
+    if v.base in PEERS:
+        require_sb3(v.base)
+        if v.extra:
+            raise PporError(f"variant {v.label}: {v.base} runs SB3's defaults and takes no flags")
+    else:
+        preset_for(env, v.base)
 
 
 def read_progress(folder: Path) -> list[dict[str, float]]:
@@ -69,11 +88,26 @@ def read_progress(folder: Path) -> list[dict[str, float]]:
         ]
 
 
+def _peer_command(plan: RunPlan, env: str, steps: int) -> list[str]:
+    """A peer starts again from scratch: SB3 runs have no checkpoint to resume from."""
+    (plan.folder / "progress.csv").unlink(missing_ok=True)
+    from ppor.learner.presets import get_preset
+
+    log_every = get_preset(preset_for(env, "ppo10")).batch_size
+    algo = PEERS[plan.variant.base]
+    return [
+        sys.executable, "-m", "ppor.experiments.peers", algo, env, str(steps), str(plan.seed),
+        str(plan.folder), str(log_every),
+    ]  # fmt: skip
+
+
 def run_one(plan: RunPlan, env: str, steps: int, log_dir: Path) -> int:
     """Run (or resume, or skip) one training run; returns its exit code."""
     rows = read_progress(plan.folder)
     if rows and rows[-1]["steps"] >= steps:
         return 0
+    if plan.variant.base in PEERS:
+        return _run_logged(_peer_command(plan, env, steps), plan, log_dir)
     cmd = [
         sys.executable, "-m", "ppor.cli", "train", "--env", env, "--variant", plan.algo,
         "--preset", preset_for(env, plan.variant.base), "--steps", str(steps),
@@ -81,6 +115,10 @@ def run_one(plan: RunPlan, env: str, steps: int, log_dir: Path) -> int:
     ]  # fmt: skip
     if (plan.folder / "checkpoint.pt").exists():
         cmd.append("--resume")
+    return _run_logged(cmd, plan, log_dir)
+
+
+def _run_logged(cmd: list[str], plan: RunPlan, log_dir: Path) -> int:
     log_dir.mkdir(parents=True, exist_ok=True)
     with open(log_dir / f"{plan.variant.label}-s{plan.seed}.log", "a") as log:
         env_vars = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -91,8 +129,8 @@ def run_all(
     env: str, variants: list[VariantSpec], seeds: list[int], steps: int, out: Path, jobs: int
 ) -> list[RunPlan]:
     plans = [RunPlan(v, s, out / f"{v.label}-s{s}") for v in variants for s in seeds]
-    for p in plans:
-        preset_for(env, p.variant.base)  # refuse bad names before starting anything
+    for v in variants:
+        check_variant(env, v)  # refuse bad names before starting anything
     with ThreadPoolExecutor(max_workers=jobs) as pool:
         codes = list(pool.map(lambda p: run_one(p, env, steps, out / "logs"), plans))
     failed = [f"{p.variant.label}-s{p.seed}" for p, c in zip(plans, codes, strict=True) if c]

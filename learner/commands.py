@@ -9,16 +9,15 @@ from pathlib import Path
 import typer
 
 from ppor.errors import PporError
+from ppor.learner.knobs import with_knobs
+from ppor.learner.presets import PRESETS
+
+PRESET_HELP = "hyper-parameter preset: " + ", ".join(PRESETS)
 
 
-def build_config(
-    env: str,
-    variant: str,
-    preset: str | None,
-    overrides: dict,
-    recompute_overrides: dict,
-):
-    """Preset (explicit, or the paper's for this env and variant) plus explicit overrides."""
+def build_config(env: str, variant: str, preset: str | None, knobs: dict | None = None):
+    """Preset (explicit, or the paper's for this env and variant) plus the given knobs."""
+    from ppor.learner.knobs import split_overrides
     from ppor.learner.presets import VARIANTS, default_preset, get_preset
 
     if variant not in VARIANTS:
@@ -29,14 +28,12 @@ def build_config(
         cfg = dataclasses.replace(cfg, variant=variant)
     if variant == "ppo":
         cfg = dataclasses.replace(cfg, off_epochs=0)
-    set_over = {k: v for k, v in overrides.items() if v is not None}
-    rc_over = {k: v for k, v in recompute_overrides.items() if v is not None}
-    if rc_over.get("traj_clip") == 0:
-        rc_over["traj_clip"] = None  # 0 on the command line: no truncation
+    over, rc_over = split_overrides(knobs or {})
     rc = dataclasses.replace(cfg.recompute, **rc_over)
-    return name, dataclasses.replace(cfg, recompute=rc, **set_over).validate()
+    return name, dataclasses.replace(cfg, recompute=rc, **over).validate()
 
 
+@with_knobs
 def train(
     env: str = typer.Option(
         "fetchreach-dense", help="fetchreach, fetchreach-dense, ur5-sim or gym:<id>"
@@ -45,36 +42,11 @@ def train(
     steps: int = typer.Option(150_000, min=1, help="environment transitions to collect"),
     seed: int = typer.Option(0, help="seed of networks, env and sampling"),
     out: Path | None = typer.Option(None, help="run folder (default runs/ENV-VARIANT-sSEED)"),
-    preset: str | None = typer.Option(
-        None, help="fetch-ppo10|fetch-ppo30|fetch-replay|ur5-ppo10|ur5-ppo30|ur5-replay"
-    ),
-    epochs: int | None = typer.Option(None, min=0, help="on-policy epochs (paper: 10 or 30)"),
-    off_epochs: int | None = typer.Option(None, min=0, help="off-policy epochs (replay)"),
-    off_minibatches: int | None = typer.Option(
-        None, min=1, help="minibatches per off-policy epoch (default batch/minibatch)"
-    ),
-    batch_size: int | None = typer.Option(None, min=1, help="on-policy batch size"),
-    minibatch_size: int | None = typer.Option(None, min=1, help="minibatch size"),
-    buffer_size: int | None = typer.Option(None, min=1, help="replay capacity in transitions"),
-    lr: float | None = typer.Option(None, help="Adam learning rate"),
-    traj_horizon: int | None = typer.Option(
-        None, min=1, help="steps in the value sampler's trajectory ratio"
-    ),
-    traj_clip: float | None = typer.Option(
-        None, help="upper truncation of the trajectory ratio (0: none)"
-    ),
-    bc_ir: bool | None = typer.Option(
-        None, "--bc-ir/--no-bc-ir", help="scale off-policy updates by the mean weight"
-    ),
-    lambda_decay: bool | None = typer.Option(
-        None, "--lambda-decay/--no-lambda-decay", help="λ_i = λ^(i+1) by batch age"
-    ),
-    off_target_kl: float | None = typer.Option(
-        None, help="stop the off-policy stage once an epoch's KL to π_k exceeds this"
-    ),
+    preset: str | None = typer.Option(None, help=PRESET_HELP),
     resume: bool = typer.Option(False, help="continue the run in --out from its checkpoint"),
     threads: int = typer.Option(1, min=1, help="torch CPU threads"),
     quiet: bool = typer.Option(False, help="no progress bar"),
+    knobs: dict | None = None,
 ) -> None:
     """Train in one process (serial mode, no Zenoh): PPO or PPO with Replay."""
     from ppor.learner.trainer import RunSpec, Trainer
@@ -83,23 +55,7 @@ def train(
     if resume:
         spec = _resumed_spec(out, env, steps)
     else:
-        name, cfg = build_config(
-            env,
-            variant,
-            preset,
-            dict(
-                on_epochs=epochs,
-                off_epochs=off_epochs,
-                off_minibatches=off_minibatches,
-                batch_size=batch_size,
-                minibatch_size=minibatch_size,
-                buffer_size=buffer_size,
-                lr=lr,
-                bc_ir=bc_ir,
-                off_target_kl=off_target_kl,
-            ),
-            dict(traj_horizon=traj_horizon, traj_clip=traj_clip, lambda_decay=lambda_decay),
-        )
+        name, cfg = build_config(env, variant, preset, knobs)
         spec = RunSpec(env, steps, seed, str(out), cfg, name, threads)
     trainer = Trainer(spec, resume=resume)
     _run_with_progress(trainer, quiet)

@@ -50,23 +50,67 @@ def forward_inference(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
 
 
 class GaussianPolicy(nn.Module):
-    """π(a|s) = N(μ_θ(s), diag(exp(2·log_std)))."""
+    """π(a|s) = N(μ_θ(s), diag(exp(2·log_std))).
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (64, 64)) -> None:
+    The log-std is a free parameter (baselines), or with ``state_std`` a second head of the
+    network (the paper's Appendix, item 3). ``log_std_min`` is a floor on it: the learner
+    also projects the free parameter back onto it after every step, so it never sinks below
+    the floor where the clamp would hide its gradient.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int] = (64, 64),
+        state_std: bool = False,
+        log_std_min: float | None = None,
+    ) -> None:
         super().__init__()
-        self.mean_net = mlp([obs_dim, *hidden, act_dim], out_gain=0.01)
-        self.log_std = nn.Parameter(torch.zeros(act_dim))
+        self.act_dim = act_dim
+        self.state_std = bool(state_std)
+        self.log_std_min = None if log_std_min is None else float(log_std_min)
+        out = 2 * act_dim if self.state_std else act_dim
+        self.mean_net = mlp([obs_dim, *hidden, out], out_gain=0.01)
+        if not self.state_std:
+            init = 0.0 if self.log_std_min is None else max(0.0, self.log_std_min)
+            self.log_std = nn.Parameter(torch.full((act_dim,), init))
+
+    def dist(self, obs_n: torch.Tensor, inference: bool = False) -> tuple[torch.Tensor, ...]:
+        """(μ, log σ); log σ is (act_dim,) for the free parameter, per row otherwise."""
+        h = forward_inference(self.mean_net, obs_n) if inference else self.mean_net(obs_n)
+        if self.state_std:
+            return h[..., : self.act_dim], self._floor(h[..., self.act_dim :])
+        return h, self._floor(self.log_std)
+
+    def _floor(self, log_std: torch.Tensor) -> torch.Tensor:
+        if self.log_std_min is None:
+            return log_std
+        return torch.clamp(log_std, min=self.log_std_min)
 
     def forward(self, obs_n: torch.Tensor) -> torch.Tensor:
-        return self.mean_net(obs_n)
+        return self.dist(obs_n)[0]
 
     def log_prob(self, obs_n: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        mu = self.mean_net(obs_n)
-        z = (actions - mu) * torch.exp(-self.log_std)
-        return -0.5 * z.square().sum(-1) - self.log_std.sum() - 0.5 * _LOG_2PI * mu.shape[-1]
+        mu, log_std = self.dist(obs_n)
+        z = (actions - mu) * torch.exp(-log_std)
+        return -0.5 * z.square().sum(-1) - log_std.sum(-1) - 0.5 * _LOG_2PI * self.act_dim
 
-    def entropy(self) -> torch.Tensor:
-        return self.log_std.sum() + 0.5 * (1.0 + _LOG_2PI) * self.log_std.shape[0]
+    def entropy(self, obs_n: torch.Tensor | None = None) -> torch.Tensor:
+        """Mean entropy over ``obs_n`` (which a state-dependent std needs)."""
+        if self.state_std:
+            if obs_n is None:
+                raise ValueError("a state-dependent std needs observations for its entropy")
+            log_std = self.dist(obs_n)[1]
+        else:
+            log_std = self._floor(self.log_std)
+        return log_std.sum(-1).mean() + 0.5 * (1.0 + _LOG_2PI) * self.act_dim
+
+    @torch.no_grad()
+    def project(self) -> None:
+        """Put the free log-std back on its floor after an optimiser step."""
+        if not self.state_std and self.log_std_min is not None:
+            self.log_std.clamp_(min=self.log_std_min)
 
 
 class ValueNet(nn.Module):
@@ -83,12 +127,20 @@ class ValueNet(nn.Module):
 class Agent(nn.Module):
     """Normaliser + policy + value: the whole learnable state of one run."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int] = (64, 64)) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int] = (64, 64),
+        state_std: bool = False,
+        log_std_min: float | None = None,
+    ) -> None:
         super().__init__()
         self.obs_dim = obs_dim
         self.act_dim = act_dim
+        self.hidden = tuple(int(h) for h in hidden)
         self.normalizer = ObsNormalizer(obs_dim)
-        self.pi = GaussianPolicy(obs_dim, act_dim, hidden)
+        self.pi = GaussianPolicy(obs_dim, act_dim, hidden, state_std, log_std_min)
         self.v = ValueNet(obs_dim, hidden)
 
     @torch.no_grad()
@@ -97,8 +149,9 @@ class Agent(nn.Module):
     ) -> tuple[np.ndarray, float]:
         """One action for one raw observation, and its log-prob under the current policy."""
         x = torch.from_numpy(np.asarray(obs, dtype=np.float32)).unsqueeze(0)
-        mu = self.pi(self.normalizer(x))[0].numpy().astype(np.float64)
-        log_std = self.pi.log_std.detach().numpy().astype(np.float64)
+        mu_t, log_std_t = self.pi.dist(self.normalizer(x))
+        mu = mu_t[0].numpy().astype(np.float64)
+        log_std = log_std_t.reshape(-1, self.act_dim)[0].numpy().astype(np.float64)
         if deterministic:
             eps = np.zeros_like(mu)
         else:
@@ -115,14 +168,14 @@ class Agent(nn.Module):
         n = obs.shape[0]
         logp = np.empty(n, dtype=np.float32)
         values = np.empty(n, dtype=np.float32)
-        log_std = self.pi.log_std
-        const = log_std.sum() + 0.5 * _LOG_2PI * self.act_dim
-        inv_std = torch.exp(-log_std)
+        const = 0.5 * _LOG_2PI * self.act_dim
         for i in range(0, n, chunk):
             x = self.normalizer(torch.from_numpy(np.ascontiguousarray(obs[i : i + chunk])))
             a = torch.from_numpy(np.ascontiguousarray(actions[i : i + chunk]))
-            z = forward_inference(self.pi.mean_net, x).sub_(a).mul_(inv_std)
-            logp[i : i + chunk] = (z.square_().sum(-1).mul_(-0.5).sub_(const)).numpy()
+            mu, log_std = self.pi.dist(x, inference=True)
+            z = mu.sub_(a).mul_(torch.exp(-log_std))
+            lp = z.square_().sum(-1).mul_(-0.5).sub_(log_std.sum(-1)).sub_(const)
+            logp[i : i + chunk] = lp.numpy()
             values[i : i + chunk] = forward_inference(self.v.net, x).squeeze(-1).numpy()
         return logp, values
 

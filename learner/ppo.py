@@ -13,6 +13,8 @@ import torch
 from ppor.learner.networks import Agent
 from ppor.learner.optim import GroupAdam
 from ppor.learner.presets import PPOConfig
+from ppor.learner.return_normalizer import ReturnNormalizer
+from ppor.replay.buffer import Batch
 
 
 def normalize_advantages(adv: torch.Tensor) -> torch.Tensor:
@@ -85,7 +87,8 @@ class PPOUpdater:
 
     The off-policy stage's value and policy steps each touch one network; the optimiser
     keeps a step count per network so the other one, and its moments, stay untouched, as
-    with two separate optimisers.
+    with two separate optimisers. It also owns what the learner, and only the learner,
+    adapts from the data: the reward scale and the learning-rate schedule.
     """
 
     def __init__(self, agent: Agent, cfg: PPOConfig) -> None:
@@ -94,6 +97,22 @@ class PPOUpdater:
         self.pi_params = list(agent.pi.parameters())
         self.v_params = list(agent.v.parameters())
         self.opt = GroupAdam([self.pi_params, self.v_params], lr=cfg.lr, eps=cfg.adam_eps)
+        self.returns = ReturnNormalizer(cfg.gamma)
+
+    def observe(self, batch: Batch, progress: float) -> None:
+        """Take in a new batch before learning from it: normalisers, and the learning rate
+        for ``progress`` (the fraction of the run's transitions collected before it)."""
+        if self.cfg.obs_norm:
+            self.agent.normalizer.update(batch.obs)
+        if self.cfg.reward_scale:
+            self.returns.update(batch.rewards, batch.seg_end)
+        if self.cfg.lr_schedule == "linear":
+            self.opt.lr = self.cfg.lr * max(0.0, 1.0 - float(progress))
+
+    @property
+    def reward_scale(self) -> float:
+        """What rewards are multiplied by before returns and values are computed."""
+        return self.returns.scale if self.cfg.reward_scale else 1.0
 
     def step(
         self,
@@ -111,7 +130,7 @@ class PPOUpdater:
             pg_loss, kl, clip_frac = clipped_surrogate(
                 logp, mb.logp_old, normalize_advantages(mb.adv), cfg.clip_range
             )
-            entropy = self.agent.pi.entropy()
+            entropy = self.agent.pi.entropy(mb.obs_n)
             loss = pg_loss - cfg.ent_coef * entropy if cfg.ent_coef else pg_loss
             stats.add("policy_loss", pg_loss)
             stats.add("approx_kl", kl)
@@ -130,9 +149,18 @@ class PPOUpdater:
         loss.backward()
         which = ([0] if policy else []) + ([1] if value else [])
         self.opt.clip_and_step(which, cfg.max_grad_norm)
+        if policy:
+            self.agent.pi.project()
 
     def state_dict(self) -> dict:
-        return {"opt": self.opt.state_dict()}
+        return {
+            "opt": self.opt.state_dict(),
+            "lr": self.opt.lr,
+            "returns": self.returns.state_dict(),
+        }
 
     def load_state_dict(self, state: dict) -> None:
         self.opt.load_state_dict(state["opt"])
+        self.opt.lr = float(state.get("lr", self.cfg.lr))
+        if "returns" in state:
+            self.returns.load_state_dict(state["returns"])

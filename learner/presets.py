@@ -9,6 +9,7 @@ from ppor.errors import PporError
 from ppor.replay.recompute import RecomputeConfig
 
 VARIANTS = ("ppo", "replay")
+LR_SCHEDULES = ("constant", "linear")
 
 
 @dataclass(frozen=True)
@@ -29,9 +30,19 @@ class PPOConfig:
     off_minibatches: int | None = None
     buffer_size: int = 8000  # Tables I/II
     clip_range: float = 0.2  # Tables I/II
-    vf_clip: float | None = 0.2  # baselines clips the value change by the clip range
-    max_grad_norm: float = 0.5  # Tables I/II, per network
+    # Clip of the value change per update, in the units of the (scaled) return; None: off.
+    # baselines clips at the clip range, after VecNormalize has scaled the rewards.
+    vf_clip: float | None = 0.2
+    max_grad_norm: float | None = 0.5  # Tables I/II, per network; None: no clipping
     hidden: tuple[int, ...] = (64, 64)
+    # Running mean/std observation normalisation (baselines); the paper did not use it.
+    obs_norm: bool = True
+    # Divide rewards by the running std of the discounted return (VecNormalize's reward
+    # scaling), in the learner: the buffer keeps raw rewards.
+    reward_scale: bool = False
+    lr_schedule: str = "constant"  # or "linear": to 0 over the run's transitions (baselines)
+    log_std_min: float | None = None  # floor of the policy's log-std; None: none
+    state_std: bool = False  # log-std from the policy network instead of a free parameter
     bc_ir: bool = False  # scale off-policy updates by the buffer's mean weight (BC-IR)
     # Stop the off-policy stage after an epoch whose mean approx KL(π_k ‖ π_θ) exceeds this
     # (None: run every epoch, as the paper). Not in the paper; see README.
@@ -53,6 +64,12 @@ class PPOConfig:
             return self.off_minibatches
         return max(1, self.batch_size // self.minibatch_size)
 
+    def build_agent(self, obs_dim: int, act_dim: int):  # -> Agent
+        """A fresh agent of this configuration's architecture."""
+        from ppor.learner.networks import Agent
+
+        return Agent(obs_dim, act_dim, self.hidden, self.state_std, self.log_std_min)
+
     def validate(self) -> PPOConfig:
         """Refuse settings that cannot run, with the reason."""
         if self.variant not in VARIANTS:
@@ -64,6 +81,24 @@ class PPOConfig:
             (self.buffer_size >= self.batch_size, "buffer must hold at least one batch"),
             (self.lr > 0, "learning rate must be > 0"),
             (self.clip_range > 0, "clip range must be > 0"),
+            (self.vf_clip is None or self.vf_clip > 0, "value clip must be > 0 (or off)"),
+            (
+                self.max_grad_norm is None or self.max_grad_norm > 0,
+                "gradient-norm clip must be > 0 (or off)",
+            ),
+            (self.ent_coef >= 0, "entropy coefficient must be >= 0"),
+            (self.vf_coef > 0, "value loss coefficient must be > 0"),
+            (self.adam_eps > 0, "Adam epsilon must be > 0"),
+            (self.off_target_kl is None or self.off_target_kl > 0, "off-policy KL must be > 0"),
+            (
+                self.lr_schedule in LR_SCHEDULES,
+                f"unknown learning-rate schedule {self.lr_schedule!r} "
+                f"(choose from {', '.join(LR_SCHEDULES)})",
+            ),
+            (
+                self.recompute.policy_rho_clip is None or self.recompute.policy_rho_clip > 0,
+                "policy-sampler ρ cap must be > 0",
+            ),
             (0 <= self.gamma <= 1 and 0 <= self.lam <= 1, "gamma and lambda must be in [0, 1]"),
             (self.recompute.rho_bar >= self.recompute.c_bar, "rho_bar must be >= c_bar"),
             (
@@ -91,17 +126,40 @@ class PPOConfig:
 
 _FETCH = PPOConfig(batch_size=1600, minibatch_size=40)
 _UR5 = PPOConfig(batch_size=2000, minibatch_size=50)
+# Table III: the Appendix's "9 steps" PPO, without any baselines trick (no value or gradient
+# clipping, no observation normalisation, a free log-std, torch's Adam epsilon). The
+# Appendix ablation adds each trick back by flag (`--vf-clip 0.5`, `--max-grad-norm 0.5`,
+# `--state-std`, `--obs-norm`). Its advantages are normalised per minibatch of 250, not per
+# batch.
+_PPO9 = PPOConfig(
+    variant="ppo",
+    batch_size=2000,
+    minibatch_size=250,
+    on_epochs=10,
+    vf_coef=1.0,
+    vf_clip=None,
+    max_grad_norm=None,
+    obs_norm=False,
+    adam_eps=1e-8,
+)
 
 PRESETS: dict[str, PPOConfig] = {
     # Table I (FetchReach), the three variants of Fig. 5.
     "fetch-ppo10": dataclasses.replace(_FETCH, variant="ppo", on_epochs=10),
     "fetch-ppo30": dataclasses.replace(_FETCH, variant="ppo", on_epochs=30),
-    "fetch-replay": dataclasses.replace(_FETCH, variant="replay", on_epochs=30, off_epochs=60),
+    "fetch-replay-literal": dataclasses.replace(
+        _FETCH, variant="replay", on_epochs=30, off_epochs=60
+    ),
+    "fetch-ppo9": _PPO9,
     # Table II (UR5-2D), the three variants of Fig. 6.
     "ur5-ppo10": dataclasses.replace(_UR5, variant="ppo", on_epochs=10),
     "ur5-ppo30": dataclasses.replace(_UR5, variant="ppo", on_epochs=30),
-    "ur5-replay": dataclasses.replace(_UR5, variant="replay", on_epochs=20, off_epochs=40),
+    "ur5-replay-literal": dataclasses.replace(_UR5, variant="replay", on_epochs=20, off_epochs=40),
+    "ur5-ppo9": _PPO9,
 }
+# The default replay of each family: chosen by the study in docs/results/ (README, Results).
+PRESETS["fetch-replay"] = PRESETS["fetch-replay-literal"]
+PRESETS["ur5-replay"] = PRESETS["ur5-replay-literal"]
 
 
 def default_preset(env: str, variant: str) -> str:

@@ -37,6 +37,7 @@ from ppor.protocol.messages import (
 )
 from ppor.protocol.transport import Transport
 from ppor.replay.assembly import batch_from_message
+from ppor.replay.recompute import recompute_to_meta
 from ppor.replay.resampling import WeightStats
 from ppor.service.node import Node
 
@@ -157,7 +158,7 @@ class LearnerProcess:
         self.spec = spec
         self.cfg = spec.cfg.validate()
         torch.manual_seed(spec.seed)
-        self.agent = Agent(spec.obs_dim, spec.act_dim, self.cfg.hidden)
+        self.agent = self.cfg.build_agent(spec.obs_dim, spec.act_dim)
         self.updater = PPOUpdater(self.agent, self.cfg)
         self.gen = torch.Generator().manual_seed(spec.seed)
         self.rng = np.random.default_rng(spec.seed + 1)
@@ -190,7 +191,15 @@ class LearnerProcess:
     def publish_weights(self, stage: str) -> None:
         # meta["iteration"] counts completed iterations: the weights after the on-policy
         # stage of iteration k still say k-1, so a lockstep actor waits for the final ones.
-        w = agent_to_weights(self.agent, self.version, iteration=self.iteration, stage=stage)
+        w = agent_to_weights(
+            self.agent,
+            self.version,
+            iteration=self.iteration,
+            stage=stage,
+            # What the replay server must recompute R with: this learner's settings.
+            reward_scale=self.updater.reward_scale,
+            recompute=recompute_to_meta(self.cfg.recompute),
+        )
         payload = self.node.encoder.encode(w)
         self._weights_payload = payload
         self.t.publish(keys.weights(self.run), payload, block=True)
@@ -250,8 +259,15 @@ class LearnerProcess:
             return self.source, {}
 
         self.state = "on-policy"
+        progress = max(0, msg.total_transitions - len(batch)) / self.spec.total_steps
         stats: dict[str, Any] = iterate(
-            self.updater, batch, self.cfg, self.gen, replay_ready, train_on_policy=not skip_on
+            self.updater,
+            batch,
+            self.cfg,
+            self.gen,
+            replay_ready,
+            train_on_policy=not skip_on,
+            progress=progress,
         )
         stats.update(policy_lag=lag, on_policy_skipped=int(skip_on))
         if not skip_on:

@@ -51,6 +51,9 @@ CSV_FIELDS = [
     "ess_frac_policy",
     "ess_frac_value",
     "off_epochs_run",
+    "log_std",
+    "lr",
+    "reward_scale",
     "recompute_ms",
     "iteration_s",
     "steps_per_s",
@@ -111,7 +114,7 @@ class Trainer:
         self.env = make_env(spec.env, seed=spec.seed)
         obs_dim = self.env.observation_space.shape[0]
         act_dim = self.env.action_space.shape[0]
-        self.agent = Agent(obs_dim, act_dim, self.cfg.hidden)
+        self.agent = self.cfg.build_agent(obs_dim, act_dim)
         self.variant = Variant(self.agent, self.cfg, spec.seed)
         self.collector = Collector(self.env, self.agent, spec.seed)
         self.iteration = 0
@@ -188,8 +191,9 @@ class Trainer:
                 n = min(cfg.batch_size, self.spec.total_steps - self.collector.total_steps)
                 if n < cfg.minibatch_size:
                     break
+                progress_frac = self.collector.total_steps / self.spec.total_steps
                 batch, _ = self.collector.collect(n, policy_version=self.iteration)
-                stats = self.variant.iterate(batch)
+                stats = self.variant.iterate(batch, progress_frac)
                 self.iteration += 1
                 dt = time.perf_counter() - t0
                 row = {

@@ -19,7 +19,7 @@ from ppor.learner.presets import PPOConfig
 from ppor.replay.buffer import Batch, ReplayBuffer
 from ppor.replay.recompute import ReplaySnapshot, build_snapshot
 from ppor.replay.resampling import WeightStats
-from ppor.replay.returns import explained_variance, gae, next_values_from
+from ppor.replay.returns import explained_variance, gae, next_values_from, scaled_rewards
 
 
 def _t(x: np.ndarray) -> torch.Tensor:
@@ -42,7 +42,7 @@ def on_policy_stage(
     end_values = agent.value(batch.next_obs[batch.seg_end]).astype(np.float64)
     nv = next_values_from(values, batch.seg_end, end_values)
     adv, ret = gae(
-        batch.rewards.astype(np.float64),
+        scaled_rewards(batch.rewards, updater.reward_scale),
         values,
         nv,
         batch.terminated,
@@ -89,7 +89,7 @@ class LocalReplaySource:
         self.snapshot: ReplaySnapshot | None = None
         self._tensors: dict[str, torch.Tensor] = {}
 
-    def refresh(self, version: int = 0) -> float:
+    def refresh(self, version: int = 0, reward_scale: float = 1.0) -> float:
         """Recompute everything for the current π_θ and V_w; returns the seconds it took."""
         snap = build_snapshot(
             self.buffer.flat(),
@@ -97,6 +97,7 @@ class LocalReplaySource:
             lambda flat: evaluate_buffer(self.agent, flat),
             self.cfg.recompute,
             version,
+            reward_scale,
         )
         self.snapshot = snap
         rows = snap.rows(np.arange(len(snap.flat)))
@@ -176,20 +177,32 @@ def iterate(
     gen: torch.Generator,
     replay_ready: ReplayReady,
     train_on_policy: bool = True,
+    progress: float = 0.0,
 ) -> dict[str, float]:
     """One iteration of Algorithm 2 (of PPO, without the off-policy stage).
 
-    The normaliser takes in the batch, the on-policy stage runs, then ``replay_ready`` puts
+    The normalisers take in the batch, the on-policy stage runs, then ``replay_ready`` puts
     the batch in R and has R recomputed with the updated networks (in process, or by the
     replay server) and returns the source to draw from, with its own statistics.
+    ``progress`` is the fraction of the run's transitions collected before this batch.
     """
-    updater.agent.normalizer.update(batch.obs)
+    updater.observe(batch, progress)
     stats = on_policy_stage(updater, batch, cfg, gen) if train_on_policy else {}
+    stats["lr"] = updater.opt.lr
+    stats["reward_scale"] = updater.reward_scale
     if cfg.variant == "replay":
         source, ready_stats = replay_ready()
         stats.update(ready_stats)
         stats.update(off_policy_stage(updater, source, cfg))
+    stats["log_std"] = mean_log_std(updater.agent, batch.obs)
     return stats
+
+
+def mean_log_std(agent: Agent, obs: np.ndarray) -> float:
+    """The policy's mean log σ over these raw observations (σ's collapse is a failure mode
+    of long off-policy stages)."""
+    with torch.no_grad():
+        return float(agent.pi.dist(agent.normalizer(_t(obs)))[1].mean())
 
 
 class Variant:
@@ -203,13 +216,13 @@ class Variant:
         self.buffer = ReplayBuffer(cfg.buffer_size)
         self.source = LocalReplaySource(self.buffer, agent, cfg, seed + 1)
 
-    def iterate(self, batch: Batch) -> dict[str, float]:
+    def iterate(self, batch: Batch, progress: float = 0.0) -> dict[str, float]:
         def replay_ready() -> tuple[MinibatchSource, dict[str, float]]:
             self.buffer.add(batch)
-            ms = 1e3 * self.source.refresh()
+            ms = 1e3 * self.source.refresh(reward_scale=self.updater.reward_scale)
             return self.source, {"recompute_ms": ms, "replay_size": float(len(self.buffer))}
 
-        return iterate(self.updater, batch, self.cfg, self.gen, replay_ready)
+        return iterate(self.updater, batch, self.cfg, self.gen, replay_ready, progress=progress)
 
     def state_dict(self) -> dict:
         return {

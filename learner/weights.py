@@ -2,7 +2,7 @@
 
 The message carries the policy and value parameters and the normaliser statistics, so a
 receiver rebuilds exactly the function the learner had; the architecture travels in
-``meta["hidden"]``.
+``meta``: ``hidden`` (the widths), ``state_std`` and ``log_std_min`` (absent: no floor).
 """
 
 from __future__ import annotations
@@ -20,7 +20,12 @@ def agent_to_weights(agent: Agent, version: int, **meta: int | float | str | boo
         name: t.detach().to(torch.float32).numpy().copy() for name, t in agent.named_parameters()
     }
     norm = agent.normalizer.state_arrays()
-    widths = [m.out_features for m in agent.v.net if isinstance(m, torch.nn.Linear)][:-1]
+    arch: dict[str, int | float | str | bool] = {
+        "hidden": ",".join(map(str, agent.hidden)),
+        "state_std": agent.pi.state_std,
+    }
+    if agent.pi.log_std_min is not None:
+        arch["log_std_min"] = agent.pi.log_std_min
     return Weights(
         version=version,
         obs_dim=agent.obs_dim,
@@ -29,13 +34,24 @@ def agent_to_weights(agent: Agent, version: int, **meta: int | float | str | boo
         norm_mean=norm["mean"],
         norm_var=norm["var"],
         norm_count=float(norm["count"]),
-        meta={"hidden": ",".join(map(str, widths)), **meta},
+        meta={**arch, **meta},
     )
 
 
-def hidden_of(w: Weights) -> tuple[int, ...]:
+Architecture = tuple[tuple[int, ...], bool, float | None]
+
+
+def architecture_of(w: Weights) -> Architecture:
+    """(hidden widths, state-dependent std, log-std floor): what an agent must be built as."""
     text = str(w.meta.get("hidden", "64,64"))
-    return tuple(int(x) for x in text.split(",") if x)
+    try:
+        hidden = tuple(int(x) for x in text.split(",") if x)
+    except ValueError:
+        raise ValueError(f"weights v{w.version}: bad hidden widths {text!r}") from None
+    floor = w.meta.get("log_std_min")
+    if floor is not None and not isinstance(floor, (int, float)):
+        raise ValueError(f"weights v{w.version}: bad log_std_min {floor!r}")
+    return hidden, bool(w.meta.get("state_std", False)), None if floor is None else float(floor)
 
 
 def load_weights(agent: Agent, w: Weights) -> None:
@@ -55,7 +71,8 @@ def load_weights(agent: Agent, w: Weights) -> None:
 
 def weights_to_agent(w: Weights) -> Agent:
     """A fresh agent built from a Weights message (for actors and the replay server)."""
-    agent = Agent(w.obs_dim, w.act_dim, hidden_of(w))
+    hidden, state_std, floor = architecture_of(w)
+    agent = Agent(w.obs_dim, w.act_dim, hidden, state_std, floor)
     load_weights(agent, w)
     agent.eval()
     return agent

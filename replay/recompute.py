@@ -7,6 +7,8 @@ server call the same function.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -19,6 +21,7 @@ from ppor.replay.returns import (
     gae,
     lambda_decay,
     next_values_from,
+    scaled_rewards,
     trajectory_log_ratio,
     vtrace,
 )
@@ -40,6 +43,33 @@ class RecomputeConfig:
     traj_clip: float | None = 2.0
     # λ_i = λ^(i+1) for a batch of age i; off gives every batch the plain λ.
     lambda_decay: bool = True
+    # Upper truncation of the policy sampler's weights ρ_t (None: none), which bounds the
+    # share of the draws a single row can take. Not in the paper.
+    policy_rho_clip: float | None = None
+
+
+def recompute_to_meta(cfg: RecomputeConfig) -> str:
+    """The settings as one JSON text, for a weights message's flat ``meta``."""
+    return json.dumps(dataclasses.asdict(cfg), sort_keys=True)
+
+
+def recompute_from_meta(text: object) -> RecomputeConfig:
+    """Inverse of ``recompute_to_meta``; ValueError with the reason for anything else."""
+    try:
+        d = json.loads(str(text))
+        cfg = RecomputeConfig(**d)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"bad recompute settings: {exc}") from None
+    numbers = [cfg.gamma, cfg.lam, cfg.rho_bar, cfg.c_bar]
+    if not all(isinstance(x, (int, float)) and 0 <= x for x in numbers) or cfg.gamma > 1:
+        raise ValueError(f"bad recompute settings: {text}")
+    if cfg.rho_bar < cfg.c_bar:
+        raise ValueError("bad recompute settings: rho_bar < c_bar")
+    for name in ("traj_horizon", "traj_clip", "policy_rho_clip"):
+        x = getattr(cfg, name)
+        if x is not None and (not isinstance(x, (int, float)) or x <= 0):
+            raise ValueError(f"bad recompute settings: {name}={x!r}")
+    return cfg
 
 
 @dataclass(frozen=True)
@@ -54,10 +84,11 @@ class Recomputed:
     returns: np.ndarray  # λ'-returns
     vtrace_targets: np.ndarray  # V-trace v_s
     traj_log_ratio: np.ndarray  # log trajectory ratio, the value sampler's log-weights
+    policy_log_weights: np.ndarray  # log ρ_t, truncated at policy_rho_clip when it is set
 
     def policy_sampler(self) -> ImportanceSampler:
         """Resampling by the state-action ratio ρ_t."""
-        return ImportanceSampler(self.log_rho)
+        return ImportanceSampler(self.policy_log_weights)
 
     def value_sampler(self) -> ImportanceSampler:
         """Resampling by the ratio of the steps from t on."""
@@ -71,14 +102,16 @@ def recompute(
     values: np.ndarray,
     end_values: np.ndarray,
     cfg: RecomputeConfig,
+    reward_scale: float = 1.0,
 ) -> Recomputed:
     """ρ, λ'-advantages and returns, V-trace targets and trajectory ratios for every row.
 
-    ``end_values`` is V at ``flat.next_obs[flat.seg_end]``, in order.
+    ``end_values`` is V at ``flat.next_obs[flat.seg_end]``, in order. ``reward_scale`` is
+    the learner's current reward scaling (1: raw rewards); values are in its units.
     """
     logp64 = np.asarray(logp, dtype=np.float64)
     v = np.asarray(values, dtype=np.float64)
-    rewards = flat.rewards.astype(np.float64)
+    rewards = scaled_rewards(flat.rewards, reward_scale)
     nv = next_values_from(v, flat.seg_end, np.asarray(end_values, dtype=np.float64))
     log_rho = logp64 - flat.logp_mu.astype(np.float64)
     lambdas = lambda_decay(cfg.lam, ages) if cfg.lambda_decay else np.full(len(v), cfg.lam)
@@ -97,6 +130,9 @@ def recompute(
     )
     log_clip = None if cfg.traj_clip is None else float(np.log(cfg.traj_clip))
     traj = trajectory_log_ratio(log_rho, flat.seg_end, cfg.traj_horizon, log_clip)
+    policy_lw = log_rho
+    if cfg.policy_rho_clip is not None:
+        policy_lw = np.minimum(log_rho, float(np.log(cfg.policy_rho_clip)))
     return Recomputed(
         logp=logp64,
         values=v,
@@ -106,6 +142,7 @@ def recompute(
         returns=ret,
         vtrace_targets=targets,
         traj_log_ratio=traj,
+        policy_log_weights=policy_lw,
     )
 
 
@@ -144,11 +181,16 @@ class ReplaySnapshot:
 
 
 def build_snapshot(
-    flat: Batch, ages: np.ndarray, evaluate: Evaluator, cfg: RecomputeConfig, version: int
+    flat: Batch,
+    ages: np.ndarray,
+    evaluate: Evaluator,
+    cfg: RecomputeConfig,
+    version: int,
+    reward_scale: float = 1.0,
 ) -> ReplaySnapshot:
     """Evaluate the networks over the buffer and recompute everything (step 4 of Alg. 2)."""
     t0 = time.perf_counter()
     logp, values, end_values = evaluate(flat)
-    res = recompute(flat, ages, logp, values, end_values, cfg)
+    res = recompute(flat, ages, logp, values, end_values, cfg, reward_scale)
     samplers = {"policy": res.policy_sampler(), "value": res.value_sampler()}
     return ReplaySnapshot(version, flat, res, samplers, time.perf_counter() - t0)

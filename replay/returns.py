@@ -48,6 +48,30 @@ def next_values_from(values: np.ndarray, seg_end: np.ndarray, end_values: np.nda
     return nv
 
 
+REWARD_CLIP = 10.0  # VecNormalize's clip of scaled rewards
+
+
+def scaled_rewards(rewards: np.ndarray, scale: float) -> np.ndarray:
+    """r·scale clipped to ±REWARD_CLIP (VecNormalize), as float64; scale 1 leaves r as is."""
+    r = np.asarray(rewards, dtype=np.float64)
+    if scale == 1.0:
+        return r
+    return np.clip(r * scale, -REWARD_CLIP, REWARD_CLIP)
+
+
+def discounted_returns(rewards: np.ndarray, seg_end: np.ndarray, gamma: float) -> np.ndarray:
+    """G_t = r_t + γ·G_{t−1}, forward from the start of each segment (VecNormalize's ``ret``).
+
+    Its running variance is what reward scaling divides by. A segment cut at a batch end
+    restarts at 0, which slightly underestimates that variance for the piece.
+    """
+    r = np.asarray(rewards, dtype=np.float64)
+    # Forward recurrence = the reverse scan on reversed arrays; a segment starts after an end.
+    starts = np.concatenate(([True], np.asarray(seg_end[:-1], dtype=bool)))
+    cont = gamma * (1.0 - starts.astype(np.float64))
+    return reverse_linear_scan(r[::-1], cont[::-1])[::-1]
+
+
 def td_errors(
     rewards: np.ndarray,
     values: np.ndarray,

@@ -37,7 +37,12 @@ from ppor.protocol.messages import (
 from ppor.protocol.transport import Transport
 from ppor.replay.assembly import BatchAssembler, batch_from_message
 from ppor.replay.buffer import ReplayBuffer
-from ppor.replay.recompute import RecomputeConfig, ReplaySnapshot, build_snapshot
+from ppor.replay.recompute import (
+    RecomputeConfig,
+    ReplaySnapshot,
+    build_snapshot,
+    recompute_from_meta,
+)
 from ppor.service.node import Node
 
 log = logging.getLogger("ppor.replay")
@@ -199,6 +204,7 @@ class ReplayServer:
             if self.snapshot is not None and w.version <= self.snapshot.version:
                 continue
             try:
+                rc, scale = self._recompute_settings(w)
                 if self._agent is None:
                     self._agent = weights_to_agent(w)
                 else:
@@ -212,11 +218,22 @@ class ReplayServer:
                     continue
                 flat, ages = self.buffer.flat(), self.buffer.ages()
             snap = build_snapshot(
-                flat, ages, partial(evaluate_buffer, self._agent), self.cfg.recompute, w.version
+                flat, ages, partial(evaluate_buffer, self._agent), rc, w.version, scale
             )
             self.snapshot = snap  # atomic swap: handlers see the old or the new one, whole
             self.last_recompute_ms = 1e3 * snap.seconds
             self.counters["recomputes"] += 1
+
+    def _recompute_settings(self, w: Weights) -> tuple[RecomputeConfig, float]:
+        """The learner's recompute settings and reward scale, carried by its weights; a
+        learner that sends none gets this server's own settings and raw rewards."""
+        rc = self.cfg.recompute
+        if "recompute" in w.meta:
+            rc = recompute_from_meta(w.meta["recompute"])
+        scale = w.meta.get("reward_scale", 1.0)
+        if type(scale) not in (int, float) or not (0.0 < scale < float("inf")):
+            raise ValueError(f"bad reward_scale {scale!r}")
+        return rc, float(scale)
 
     # -- queries ------------------------------------------------------------------------------
     def _on_sample(self, payload: bytes) -> bytes | None:

@@ -14,6 +14,7 @@ from pathlib import Path
 import typer
 
 from ppor.errors import PporError
+from ppor.learner.knobs import with_knobs
 
 RUN_HELP = "run id: the key space ppor/<run>/v1/..."
 LISTEN_HELP = "zenoh endpoint to listen on (makes this process the hub)"
@@ -66,7 +67,7 @@ def replay(
     from ppor.service.node import open_transport
 
     _, cfg = build_config(
-        env, variant, preset, dict(batch_size=batch_size, buffer_size=buffer_size), {}
+        env, variant, preset, dict(batch_size=batch_size, buffer_size=buffer_size)
     )
     _setup_logging(run_dir, "replay")
     transport = open_transport(listen, connect, zenoh_config)
@@ -93,15 +94,11 @@ def replay(
     transport.close()
 
 
+@with_knobs
 def learner(
     env: str = typer.Option("ur5-sim", help="env (for observation/action sizes and preset)"),
     variant: str = typer.Option("replay", help="ppo or replay"),
     preset: str | None = typer.Option(None, help="hyper-parameter preset"),
-    epochs: int | None = typer.Option(None, min=0, help="on-policy epochs"),
-    off_epochs: int | None = typer.Option(None, min=0, help="off-policy epochs"),
-    batch_size: int | None = typer.Option(None, min=1, help="on-policy batch size"),
-    minibatch_size: int | None = typer.Option(None, min=1, help="minibatch size"),
-    buffer_size: int | None = typer.Option(None, min=1, help="replay capacity (transitions)"),
     steps: int = typer.Option(150_000, min=1, help="stop after this many transitions"),
     seed: int = typer.Option(0, help="seed of networks and sampling"),
     max_policy_lag: int | None = typer.Option(
@@ -113,25 +110,14 @@ def learner(
     listen: list[str] = typer.Option([], help=LISTEN_HELP),
     connect: list[str] = typer.Option([], help=CONNECT_HELP),
     zenoh_config: str | None = typer.Option(None, help=CONFIG_HELP),
+    knobs: dict | None = None,
 ) -> None:
     """The learner: on-policy stage, off-policy stage from the replay server, weights out."""
     from ppor.learner.commands import build_config
     from ppor.learner.process import LearnerProcess, LearnerSpec
     from ppor.service.node import open_transport
 
-    _, cfg = build_config(
-        env,
-        variant,
-        preset,
-        dict(
-            on_epochs=epochs,
-            off_epochs=off_epochs,
-            batch_size=batch_size,
-            minibatch_size=minibatch_size,
-            buffer_size=buffer_size,
-        ),
-        {},
-    )
+    _, cfg = build_config(env, variant, preset, knobs)
     _setup_logging(run_dir, "learner")
     import torch
 
@@ -169,7 +155,7 @@ def run(
 
     if clock not in ("realtime", "fast"):
         raise PporError(f"unknown clock {clock!r} (choose realtime or fast)")
-    _, cfg = build_config(env, variant, preset, {}, {})
+    _, cfg = build_config(env, variant, preset)
     plan = ServicePlan(env, variant, preset, steps, seed, clock, out, lockstep, port)
     raise typer.Exit(run_service(plan, cfg.batch_size, show_status=status))
 

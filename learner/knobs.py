@@ -1,0 +1,143 @@
+"""The learner's hyper-parameter flags, declared once for ``ppor train``, ``ppor learner``
+and the ``LABEL=BASE FLAGS`` variants of ``ppor experiment``.
+
+Every flag defaults to "not given" (None), so a preset's value stands unless the user says
+otherwise; ``split_overrides`` turns the given ones into PPOConfig and RecomputeConfig
+overrides. Flags that take ``off`` (``--vf-clip off``) turn a mechanism off.
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import typer
+
+from ppor.errors import PporError
+
+OFF_WORDS = ("off", "none")
+
+
+@dataclass(frozen=True)
+class Knob:
+    """One flag: ``field`` is a PPOConfig field, or ``recompute.<field>``."""
+
+    field: str
+    kind: str  # "int", "float", "float|off", "bool", "str"
+    help: str
+    flag: str | None = None  # default: --field-with-dashes
+    min: float | None = None
+    positive: bool = True  # for "float|off": the number must be > 0
+
+    @property
+    def dest(self) -> str:
+        return self.field.split(".")[-1]
+
+    @property
+    def option(self) -> str:
+        return self.flag or "--" + self.dest.replace("_", "-")
+
+    def annotation(self) -> Any:
+        return {"int": int | None, "float": float | None, "bool": bool | None}.get(
+            self.kind, str | None
+        )
+
+    def typer_option(self) -> Any:
+        if self.kind == "bool":
+            name = self.option[2:]
+            return typer.Option(None, f"--{name}/--no-{name}", help=self.help)
+        return typer.Option(None, self.option, help=self.help, min=self.min)
+
+    def parse(self, value: Any) -> Any:
+        if self.kind != "float|off":
+            return value
+        text = str(value).strip().lower()
+        if text in OFF_WORDS:
+            return None
+        try:
+            x = float(text)
+        except ValueError:
+            raise PporError(f"{self.option} takes a number or 'off', got {value!r}") from None
+        if self.positive and not x > 0:
+            raise PporError(f"{self.option} must be > 0 (or 'off'), got {value!r}")
+        return x
+
+
+KNOBS: tuple[Knob, ...] = (
+    Knob("on_epochs", "int", "on-policy epochs (paper: 10 or 30)", flag="--epochs", min=0),
+    Knob("off_epochs", "int", "off-policy epochs (replay)", min=0),
+    Knob(
+        "off_minibatches",
+        "int",
+        "minibatches per off-policy epoch (default batch/minibatch)",
+        min=1,
+    ),
+    Knob("batch_size", "int", "on-policy batch size", min=1),
+    Knob("minibatch_size", "int", "minibatch size", min=1),
+    Knob("buffer_size", "int", "replay capacity in transitions", min=1),
+    Knob("lr", "float", "Adam learning rate"),
+    Knob("lr_schedule", "str", "learning-rate schedule: constant, or linear (to 0 at the end)"),
+    Knob("adam_eps", "float", "Adam epsilon (baselines 1e-5, torch 1e-8)"),
+    Knob("ent_coef", "float", "entropy bonus coefficient"),
+    Knob("clip_range", "float", "PPO ratio clip ε"),
+    Knob("vf_clip", "float|off", "clip of the value change per update, or off"),
+    Knob("vf_coef", "float", "value loss coefficient"),
+    Knob("max_grad_norm", "float|off", "gradient-norm clip per network, or off"),
+    Knob("obs_norm", "bool", "running mean/std observation normalisation"),
+    Knob("reward_scale", "bool", "divide rewards by the running std of the return"),
+    Knob("log_std_min", "float|off", "floor of the policy's log-std, or off", positive=False),
+    Knob("state_std", "bool", "state-dependent log-std (a network head)"),
+    Knob("bc_ir", "bool", "scale off-policy updates by the mean weight (BC-IR)"),
+    Knob("off_target_kl", "float|off", "stop the off-policy stage once an epoch's KL exceeds this"),
+    Knob("recompute.gamma", "float", "discount γ"),
+    Knob("recompute.lam", "float", "GAE λ (λ-decay starts from it)"),
+    Knob("recompute.traj_horizon", "int", "steps in the value sampler's trajectory ratio", min=1),
+    Knob("recompute.traj_clip", "float|off", "upper truncation of the trajectory ratio, or off"),
+    Knob("recompute.lambda_decay", "bool", "λ_i = λ^(i+1) by batch age"),
+    Knob("recompute.policy_rho_clip", "float|off", "cap of the policy sampler's ρ weights, or off"),
+)
+_BY_DEST = {k.dest: k for k in KNOBS}
+
+
+def with_knobs(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Adds every knob as a keyword option of a typer command; the command receives them
+    as one ``knobs`` dict (dest -> value or None)."""
+    sig = inspect.signature(fn, eval_str=True)
+    own = [p for p in sig.parameters.values() if p.name != "knobs"]
+    taken = {p.name for p in own}
+    extra = [
+        inspect.Parameter(
+            k.dest,
+            inspect.Parameter.KEYWORD_ONLY,
+            default=k.typer_option(),
+            annotation=k.annotation(),
+        )
+        for k in KNOBS
+        if k.dest not in taken
+    ]
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        knobs = {k.dest: kwargs.pop(k.dest) for k in KNOBS if k.dest in kwargs}
+        return fn(*args, knobs=knobs, **kwargs)
+
+    params = own + extra
+    wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+    wrapper.__annotations__ = {p.name: p.annotation for p in params}
+    return wrapper
+
+
+def split_overrides(knobs: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(PPOConfig overrides, RecomputeConfig overrides) of the knobs that were given."""
+    cfg: dict[str, Any] = {}
+    rc: dict[str, Any] = {}
+    for dest, value in knobs.items():
+        if value is None:
+            continue
+        k = _BY_DEST[dest]
+        target = rc if k.field.startswith("recompute.") else cfg
+        target[dest] = k.parse(value)
+    return cfg, rc
