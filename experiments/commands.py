@@ -27,7 +27,12 @@ def experiment(
     out: Path = typer.Option(Path("runs/experiment"), help="experiment folder"),
     jobs: int = typer.Option(2, min=1, help="runs in parallel (one core each)"),
     at: str = typer.Option("", help="report returns at these steps (default: thirds of --steps)"),
-    threshold: float | None = typer.Option(None, help="return threshold (default: PPO-10's final)"),
+    threshold: float | None = typer.Option(
+        None, help="return threshold (default: the reference variant's final mean)"
+    ),
+    reference: str | None = typer.Option(
+        None, help="variant whose final return is the threshold (default ppo10, or the first)"
+    ),
     report_only: bool = typer.Option(False, help="only summarise runs already in --out"),
 ) -> None:
     """Run PPO-10, PPO-30 and PPO-replay for several seeds; write curves.png and results.md."""
@@ -38,10 +43,16 @@ def experiment(
     vs = [v.label for v in specs]
     ss = _ints(seeds, "--seeds")
     at_steps = _ints(at, "--at") if at else [steps // 3, 2 * steps // 3, steps]
-    out.mkdir(parents=True, exist_ok=True)
-    if not report_only:
+    if report_only:
+        if not out.is_dir():
+            raise PporError(f"nothing to report: {out} does not exist")
+        found = [v.label for v in specs for s in ss if (out / f"{v.label}-s{s}").is_dir()]
+        if not found:
+            raise PporError(f"nothing to report: no run of {', '.join(vs)} in {out}")
+    else:
+        out.mkdir(parents=True, exist_ok=True)
         run_all(env, specs, ss, steps, out, jobs)
-    _, md = write_report(out, vs, ss, steps, at_steps, threshold)
+    _, md = write_report(out, vs, ss, steps, at_steps, threshold, reference)
     print(md)
     print(f"curves: {out / 'curves.png'}  table: {out / 'results.md'}")
 

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ppor.errors import PporError
 from ppor.experiments.runner import read_progress
 
 
@@ -46,17 +47,51 @@ def _mean_std(xs: list[float]) -> tuple[float, float, int]:
     return float(a.mean()), float(a.std()), int(a.size)
 
 
+def mean_curve(runs: list[list[dict[str, float]]], key: str, grid: np.ndarray) -> np.ndarray:
+    """The seeds' mean of ``key`` on ``grid`` (NaN where a seed has no data yet)."""
+    curves = []
+    for rows in runs:
+        if not rows:
+            continue
+        x = np.array([r["steps"] for r in rows])
+        y = np.array([r[key] for r in rows])
+        curves.append(np.interp(grid, x, y, left=np.nan, right=np.nan))
+    if not curves:
+        return np.full(grid.shape, np.nan)
+    with warnings.catch_warnings():  # grid points no seed has reached yet are NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(np.array(curves), 0)
+
+
+def curve_steps_to(curve: np.ndarray, grid: np.ndarray, threshold: float) -> float:
+    """First grid step where the mean curve reaches ``threshold`` (NaN: never)."""
+    hit = np.flatnonzero(curve >= threshold)
+    return float(grid[hit[0]]) if hit.size else float("nan")
+
+
 def summarise(
-    out: Path, variants: list[str], seeds: list[int], at: list[int], threshold: float | None
+    out: Path,
+    variants: list[str],
+    seeds: list[int],
+    at: list[int],
+    threshold: float | None,
+    reference: str | None = None,
+    steps: int | None = None,
 ) -> dict:
+    """Returns at ``at``, and the transitions to the threshold: the return the reference
+    variant (PPO-10 unless told) ends at, per seed and on the seeds' mean curve."""
     runs = {v: {s: read_progress(out / f"{v}-s{s}") for s in seeds} for v in variants}
+    ref = reference or ("ppo10" if "ppo10" in variants else variants[0])
+    if ref not in runs:
+        raise PporError(f"reference variant {ref!r} is not among {', '.join(variants)}")
     if threshold is None:
         # The paper's comparison: the transitions each variant needs for the return that
-        # PPO-10 (or the first variant) reaches at the end.
-        ref = "ppo10" if "ppo10" in variants else variants[0]
+        # the reference reaches at the end.
         finals = [rows[-1]["mean_return_100"] for rows in runs[ref].values() if rows]
         threshold = float(np.mean(finals)) if finals else float("nan")
-    table: dict = {"threshold": threshold, "variants": {}}
+    last = steps or max((r[-1]["steps"] for v in runs.values() for r in v.values() if r), default=1)
+    grid = curve_grid(last)
+    table: dict = {"threshold": threshold, "reference": ref, "variants": {}}
     for v in variants:
         entry: dict = {"at": {}, "steps_to_threshold": {}}
         for step in at:
@@ -70,11 +105,21 @@ def summarise(
             }  # fmt: skip
         reach = [steps_to_reach(r, "mean_return_100", threshold) for r in runs[v].values()]
         entry["steps_to_threshold"] = _reached(reach)
+        curve = mean_curve(list(runs[v].values()), "mean_return_100", grid)
+        entry["curve_steps_to_threshold"] = curve_steps_to(curve, grid, threshold)
         succ = [steps_to_reach(r, "success_rate_100", SUCCESS) for r in runs[v].values()]
         if any(math.isfinite(x) for x in succ):
             entry["steps_to_success"] = _reached(succ)
         table["variants"][v] = entry
+    ref_steps = table["variants"][ref]["curve_steps_to_threshold"]
+    for e in table["variants"].values():
+        e["speedup"] = ref_steps / e["curve_steps_to_threshold"]  # NaN when either never
     return table
+
+
+def curve_grid(steps: int) -> np.ndarray:
+    """The step grid of mean curves: 150 points from steps/150 to steps."""
+    return np.linspace(0, steps, 151)[1:]
 
 
 def markdown(table: dict, at: list[int]) -> str:
@@ -86,7 +131,10 @@ def markdown(table: dict, at: list[int]) -> str:
     head = [f"return @ {s // 1000}k" for s in at]
     if has_success:
         head += [f"success @ {s // 1000}k" for s in at]
-    head.append(f"steps to return {table['threshold']:.3g}")
+    ref = table.get("reference", "")
+    head.append(f"steps to return {table['threshold']:.3g} (per seed)")
+    head.append("mean curve reaches it at")
+    head.append(f"speed-up over {ref}")
     if has_success:
         head.append(f"steps to success {SUCCESS}")
     lines = ["| variant | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
@@ -101,6 +149,10 @@ def markdown(table: dict, at: list[int]) -> str:
                 for s in at
             ]
         cells.append(_reach_cell(e.get("steps_to_threshold")))
+        cs = e.get("curve_steps_to_threshold", float("nan"))
+        cells.append(f"{cs / 1000:.0f}k" if math.isfinite(cs) else "not reached")
+        sp = e.get("speedup", float("nan"))
+        cells.append(f"{sp:.2f}×" if math.isfinite(sp) else "n/a")
         if has_success:
             cells.append(_reach_cell(e.get("steps_to_success")))
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
@@ -116,6 +168,17 @@ def _reach_cell(st: dict | None) -> str:
     return f"{st['mean_of_reached'] / 1000:.0f}k ({st['reached']}/{n} seeds)"
 
 
+def _keys(out: Path, variants: list[str], seeds: list[int]) -> list[tuple[str, str]]:
+    keys = [("mean_return_100", "average return (last 100 episodes)")]
+    for v in variants:
+        sample = read_progress(out / f"{v}-s{seeds[0]}")
+        if sample:
+            if any(math.isfinite(r["success_rate_100"]) for r in sample):
+                keys.append(("success_rate_100", "success rate (last 100 episodes)"))
+            break
+    return keys
+
+
 def plot(out: Path, variants: list[str], seeds: list[int], steps: int, path: Path) -> None:
     """Mean ± std over seeds of the 100-episode average return (and success, if any)."""
     import matplotlib
@@ -123,46 +186,69 @@ def plot(out: Path, variants: list[str], seeds: list[int], steps: int, path: Pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = [("mean_return_100", "average return (last 100 episodes)")]
-    sample = read_progress(out / f"{variants[0]}-s{seeds[0]}")
-    if sample and any(math.isfinite(r["success_rate_100"]) for r in sample):
-        keys.append(("success_rate_100", "success rate (last 100 episodes)"))
+    keys = _keys(out, variants, seeds)
     fig, axes = plt.subplots(1, len(keys), figsize=(6.5 * len(keys), 4.2), squeeze=False)
-    grid = np.linspace(0, steps, 151)[1:]
+    grid = curve_grid(steps)
     for ax, (key, label) in zip(axes[0], keys, strict=True):
         for v in variants:
-            curves = []
-            for s in seeds:
-                rows = read_progress(out / f"{v}-s{s}")
-                if not rows:
-                    continue
-                x = np.array([r["steps"] for r in rows])
-                y = np.array([r[key] for r in rows])
-                curves.append(np.interp(grid, x, y, left=np.nan, right=np.nan))
-            if not curves:
+            runs = [read_progress(out / f"{v}-s{s}") for s in seeds]
+            runs = [r for r in runs if r]
+            if not runs:
                 continue
-            c = np.array(curves)
-            with warnings.catch_warnings():  # grid points no seed has reached yet are NaN
+            m = mean_curve(runs, key, grid)
+            with warnings.catch_warnings():
                 warnings.simplefilter("ignore", RuntimeWarning)
-                m, sd = np.nanmean(c, 0), np.nanstd(c, 0)
-            ax.plot(grid, m, label=f"{v} ({len(curves)} seeds)")
+                sd = np.nanstd([mean_curve([r], key, grid) for r in runs], 0)
+            ax.plot(grid, m, label=f"{v} ({len(runs)} seeds)")
             ax.fill_between(grid, m - sd, m + sd, alpha=0.2)
         ax.set_xlabel("environment transitions")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
+def plot_runs(out: Path, variants: list[str], seeds: list[int], steps: int, path: Path) -> None:
+    """Every seed's return curve, one panel per variant (the paper's Fig. 7)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(3, len(variants))
+    nrows = math.ceil(len(variants) / cols)
+    fig, axes = plt.subplots(
+        nrows, cols, figsize=(5.0 * cols, 3.4 * nrows), squeeze=False, sharex=True, sharey=True
+    )
+    for ax, v in zip(axes.flat, variants, strict=False):
+        for s in seeds:
+            rows = read_progress(out / f"{v}-s{s}")
+            if rows:
+                ax.plot([r["steps"] for r in rows], [r["mean_return_100"] for r in rows],
+                        label=f"seed {s}", lw=1.2)  # fmt: skip
+        ax.set_title(v, fontsize=10)
+        ax.set_xlim(0, steps)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes.flat[len(variants) :]:
+        ax.set_visible(False)
+    fig.supxlabel("environment transitions")
+    fig.supylabel("average return (last 100 episodes)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def write_report(
     out: Path, variants: list[str], seeds: list[int], steps: int, at: list[int],
-    threshold: float | None,
+    threshold: float | None, reference: str | None = None,
 ) -> tuple[dict, str]:  # fmt: skip
-    table = summarise(out, variants, seeds, at, threshold)
+    table = summarise(out, variants, seeds, at, threshold, reference, steps)
     md = markdown(table, at)
     (out / "results.json").write_text(json.dumps(table, indent=2) + "\n")
     (out / "results.md").write_text(md)
     plot(out, variants, seeds, steps, out / "curves.png")
+    plot_runs(out, variants, seeds, steps, out / "runs.png")
     return table, md

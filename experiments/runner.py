@@ -93,7 +93,7 @@ def _peer_command(plan: RunPlan, env: str, steps: int) -> list[str]:
     (plan.folder / "progress.csv").unlink(missing_ok=True)
     from ppor.learner.presets import get_preset
 
-    log_every = get_preset(preset_for(env, "ppo10")).batch_size
+    log_every = min(get_preset(preset_for(env, "ppo10")).batch_size, steps)
     algo = PEERS[plan.variant.base]
     return [
         sys.executable, "-m", "ppor.experiments.peers", algo, env, str(steps), str(plan.seed),

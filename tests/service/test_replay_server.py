@@ -14,6 +14,7 @@ from ppor.actor.envs import make_env
 from ppor.learner.networks import Agent
 from ppor.learner.presets import get_preset
 from ppor.learner.process import LearnerProcess, LearnerSpec
+from ppor.learner.variants import evaluate_buffer
 from ppor.learner.weights import agent_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import (
@@ -28,6 +29,7 @@ from ppor.protocol.messages import (
 )
 from ppor.protocol.transport import InMemoryHub
 from ppor.replay.assembly import derive_seg_end
+from ppor.replay.recompute import RecomputeConfig, recompute, recompute_to_meta
 from ppor.replay.server import ReplayServer, ReplayServerConfig
 
 RUN = "t"
@@ -156,6 +158,33 @@ def test_sampling_waits_for_recompute_of_the_asked_version(tmp_path, chunks) -> 
     again = rx.receive(t.get(keys.sample(RUN), enc.encode(req))).msg
     np.testing.assert_array_equal(reply.obs, again.obs)
     assert 0.0 < reply.ess_frac <= 1.0
+    server.close()
+    hub.close()
+
+
+def test_server_recomputes_with_the_learners_settings_and_reward_scale(tmp_path, chunks) -> None:
+    hub = InMemoryHub()
+    server = make_server(hub, tmp_path)
+    t = hub.transport()
+    enc = Encoder(RUN, "learner/l")
+    for c in chunks[:8]:
+        t.publish(keys.rollouts(RUN, "a0"), Encoder(RUN, "actor/a0").encode(c))
+    wait_for(lambda: server._stats()[1]["size"] == 400)
+    agent = Agent(8, 2)
+    rc = RecomputeConfig(lam=0.9, lambda_decay=False, policy_rho_clip=1.1, traj_horizon=3)
+    meta = dict(recompute=recompute_to_meta(rc), reward_scale=0.05)
+    t.publish(keys.weights(RUN), enc.encode(agent_to_weights(agent, 1, **meta)))
+    wait_for(lambda: server.snapshot is not None and server.snapshot.version == 1)
+    flat, ages = server.buffer.flat(), server.buffer.ages()
+    want = recompute(flat, ages, *evaluate_buffer(agent, flat), rc, 0.05)
+    np.testing.assert_allclose(server.snapshot.result.vtrace_targets, want.vtrace_targets)
+    np.testing.assert_allclose(server.snapshot.result.returns, want.returns)
+    # settings that cannot be right are refused and counted, and the snapshot stays
+    bad = dict(recompute='{"gamma": 3}', reward_scale=0.05)
+    t.publish(keys.weights(RUN), enc.encode(agent_to_weights(agent, 2, **bad)))
+    t.publish(keys.weights(RUN), enc.encode(agent_to_weights(agent, 3, reward_scale=-1.0)))
+    wait_for(lambda: server.counters["weights_refused"] == 2)
+    assert server.snapshot.version == 1
     server.close()
     hub.close()
 

@@ -1,0 +1,269 @@
+"""Each study knob changes the computation it names (issue 8), and reaches the config."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from ppor.errors import PporError
+from ppor.learner.commands import build_config
+from ppor.learner.knobs import KNOBS, split_overrides
+from ppor.learner.networks import Agent
+from ppor.learner.ppo import Minibatch, PPOUpdater, StatAccumulator
+from ppor.learner.presets import PPOConfig, get_preset
+from ppor.learner.return_normalizer import ReturnNormalizer
+from ppor.learner.variants import on_policy_stage
+from ppor.replay.buffer import Batch
+from ppor.replay.recompute import RecomputeConfig, recompute
+from ppor.replay.returns import discounted_returns, scaled_rewards
+
+# A value for each knob that differs from every preset's.
+NON_DEFAULT = {
+    "on_epochs": 7, "off_epochs": 3, "off_minibatches": 2, "batch_size": 3000,
+    "minibatch_size": 60, "buffer_size": 9000, "lr": 1e-3, "lr_schedule": "linear",
+    "adam_eps": 1e-7, "ent_coef": 0.01, "clip_range": 0.1, "vf_clip": "off", "vf_coef": 0.7,
+    "max_grad_norm": "off", "obs_norm": False, "reward_scale": True, "log_std_min": "-1.5",
+    "state_std": True, "bc_ir": True, "off_target_kl": "0.05", "gamma": 0.98, "lam": 0.9,
+    "traj_horizon": 3, "traj_clip": "off", "lambda_decay": False, "policy_rho_clip": "2",
+}  # fmt: skip
+
+
+def test_every_knob_reaches_the_config() -> None:
+    assert {k.dest for k in KNOBS} == set(NON_DEFAULT)
+    base = get_preset("ur5-replay")
+    _, cfg = build_config("ur5-sim", "replay", None, NON_DEFAULT)
+    for k in KNOBS:
+        got = getattr(cfg.recompute if k.field.startswith("recompute.") else cfg, k.dest)
+        want = k.parse(NON_DEFAULT[k.dest])
+        old = getattr(base.recompute if k.field.startswith("recompute.") else base, k.dest)
+        assert got == want and got != old, (k.dest, got, want, old)
+    # knobs left out keep the preset's value
+    _, same = build_config("ur5-sim", "replay", None, {"lr": None})
+    assert same == base
+
+
+@pytest.mark.parametrize(
+    ("knobs", "message"),
+    [
+        ({"vf_clip": "abc"}, "--vf-clip takes a number or 'off'"),
+        ({"vf_clip": "-1"}, "--vf-clip must be > 0"),
+        ({"lr_schedule": "cosine"}, "unknown learning-rate schedule"),
+        ({"ent_coef": -0.1}, "entropy coefficient must be >= 0"),
+    ],
+)
+def test_bad_knob_values_are_refused_with_the_reason(knobs: dict, message: str) -> None:
+    with pytest.raises(PporError, match=message):
+        build_config("ur5-sim", "replay", None, knobs)
+
+
+def test_off_words_and_numbers_parse() -> None:
+    cfg, rc = split_overrides({"vf_clip": "OFF", "traj_clip": "none", "log_std_min": "-2"})
+    assert cfg == {"vf_clip": None, "log_std_min": -2.0} and rc == {"traj_clip": None}
+
+
+def _minibatch(agent: Agent, n: int, adv: float = 1.0, **over) -> Minibatch:
+    torch.manual_seed(0)
+    obs = torch.randn(n, agent.obs_dim)
+    with torch.no_grad():
+        mu = agent.pi(obs)
+        logp = agent.pi.log_prob(obs, mu)
+    fields = dict(
+        obs_n=obs, actions=mu, logp_old=logp, adv=torch.full((n,), adv) + torch.randn(n) * 0.1,
+        value_target=torch.zeros(n), value_old=torch.zeros(n),
+    )  # fmt: skip
+    fields.update(over)
+    return Minibatch(**fields)
+
+
+def _narrowing_minibatch(agent: Agent, n: int = 64) -> Minibatch:
+    """Good actions at the mean, bad ones two units away: the surrogate shrinks σ."""
+    mb = _minibatch(agent, n)
+    half = n // 2
+    actions = mb.actions.clone()
+    actions[half:] += 2.0
+    adv = torch.ones(n)
+    adv[half:] = -1.0
+    with torch.no_grad():
+        logp = agent.pi.log_prob(mb.obs_n, actions)
+    return dataclasses.replace(mb, actions=actions, adv=adv, logp_old=logp)
+
+
+def test_log_std_floor_holds_under_a_loss_that_pushes_sigma_down() -> None:
+    def final_log_std(floor: float | None) -> torch.Tensor:
+        agent = Agent(5, 2, log_std_min=floor)
+        up = PPOUpdater(agent, PPOConfig(lr=1e-2, clip_range=10.0, log_std_min=floor))
+        for _ in range(300):
+            up.step(_narrowing_minibatch(agent), StatAccumulator(), value=False)
+        return agent.pi.log_std.detach()
+
+    assert float(final_log_std(None).max()) < -1.5  # without a floor σ keeps shrinking
+    floored = final_log_std(-1.0)
+    assert torch.allclose(floored, torch.full_like(floored, -1.0))
+
+
+def test_state_dependent_std_has_consistent_log_probs_and_entropy() -> None:
+    torch.manual_seed(1)
+    agent = Agent(4, 3, state_std=True, log_std_min=-2.0)
+    with torch.no_grad():  # make σ depend on the state visibly
+        agent.pi.mean_net[-1].weight.normal_(0, 1.0)
+    obs = np.random.default_rng(0).standard_normal((6, 4)).astype(np.float32)
+    x = torch.from_numpy(obs)
+    mu, log_std = agent.pi.dist(x)
+    assert log_std.shape == (6, 3) and float(log_std.detach().std()) > 0.05
+    assert float(log_std.min()) >= -2.0
+    ref = torch.distributions.Normal(mu, log_std.exp())
+    acts = ref.sample()
+    lp = agent.pi.log_prob(x, acts)
+    torch.testing.assert_close(lp, ref.log_prob(acts).sum(-1))
+    torch.testing.assert_close(agent.pi.entropy(x), ref.entropy().sum(-1).mean())
+    # the buffer-wide evaluation and the actor agree with the training log-prob
+    logp_eval, _ = agent.evaluate(obs, acts.numpy())
+    np.testing.assert_allclose(logp_eval, lp.detach().numpy(), rtol=1e-5, atol=1e-5)
+    a, logp_act = agent.act(obs[0], np.random.default_rng(3))
+    lp0 = agent.pi.log_prob(x[:1], torch.from_numpy(a).unsqueeze(0))
+    assert logp_act == pytest.approx(float(lp0), abs=1e-4)
+
+
+def test_value_clip_off_lets_the_value_move_where_clipping_holds_it() -> None:
+    def moved(vf_clip: float | None) -> float:
+        torch.manual_seed(0)
+        agent = Agent(5, 2)
+        up = PPOUpdater(agent, PPOConfig(vf_clip=vf_clip))
+        obs = torch.randn(32, 5)
+        with torch.no_grad():
+            v0 = agent.v(obs)
+        # V_old well below V, target far above: the clipped branch is the larger error, and
+        # its gradient through clamp is zero.
+        mb = _minibatch(agent, 32, obs_n=obs, value_old=v0 - 5.0, value_target=v0 + 50.0)
+        up.step(mb, StatAccumulator(), policy=False)
+        with torch.no_grad():
+            return float((agent.v(obs) - v0).abs().max())
+
+    assert moved(0.2) == 0.0
+    assert moved(None) > 1e-4
+
+
+def test_max_grad_norm_off_leaves_the_gradient_unclipped() -> None:
+    def grad_norm(max_norm: float | None) -> float:
+        torch.manual_seed(0)
+        agent = Agent(5, 2)
+        up = PPOUpdater(agent, PPOConfig(max_grad_norm=max_norm, vf_clip=None))
+        mb = _minibatch(agent, 32, value_target=torch.full((32,), 100.0))
+        up.step(mb, StatAccumulator(), policy=False)
+        return float(torch.sqrt(sum(p.grad.square().sum() for p in agent.v.parameters())))
+
+    assert grad_norm(0.5) == pytest.approx(0.5, rel=1e-3)
+    assert grad_norm(None) > 10.0
+
+
+def test_entropy_coefficient_raises_sigma_when_advantages_carry_no_signal() -> None:
+    def log_std_after(ent: float) -> float:
+        agent = Agent(5, 2)
+        up = PPOUpdater(agent, PPOConfig(ent_coef=ent, lr=1e-2))
+        for _ in range(20):
+            mb = _minibatch(agent, 64, adv=0.0)
+            mb.adv.zero_()
+            up.step(mb, StatAccumulator(), value=False)
+        return float(agent.pi.log_std.mean())
+
+    assert log_std_after(0.0) == pytest.approx(0.0, abs=1e-6)
+    assert log_std_after(0.1) > 0.05
+
+
+def _batch(rng: np.random.Generator, n: int = 40, scale: float = 30.0) -> Batch:
+    seg_end = np.zeros(n, bool)
+    seg_end[[9, 24, n - 1]] = True
+    trunc = seg_end.copy()
+    return Batch(
+        obs=rng.standard_normal((n, 3)).astype(np.float32) * 5 + 2,
+        next_obs=rng.standard_normal((n, 3)).astype(np.float32),
+        actions=rng.standard_normal((n, 2)).astype(np.float32),
+        rewards=(rng.standard_normal(n) * scale).astype(np.float32),
+        terminated=np.zeros(n, bool), truncated=trunc, seg_end=seg_end,
+        logp_mu=np.full(n, -2.0, np.float32), policy_version=np.zeros(n, np.int64),
+    )  # fmt: skip
+
+
+def test_discounted_returns_match_a_loop_reference() -> None:
+    rng = np.random.default_rng(0)
+    b = _batch(rng)
+    want, g = np.empty(len(b)), 0.0
+    for t in range(len(b)):
+        start = t == 0 or b.seg_end[t - 1]
+        g = float(b.rewards[t]) + (0.0 if start else 0.9 * g)
+        want[t] = g
+    np.testing.assert_allclose(discounted_returns(b.rewards, b.seg_end, 0.9), want, rtol=1e-12)
+
+
+def test_reward_scale_divides_by_the_return_std_in_both_stages() -> None:
+    rng = np.random.default_rng(0)
+    b = _batch(rng)
+    norm = ReturnNormalizer(0.99)
+    norm.update(b.rewards, b.seg_end)
+    g = discounted_returns(b.rewards, b.seg_end, 0.99)
+    assert norm.scale == pytest.approx(1.0 / g.std(), rel=1e-3)
+    # the on-policy stage's returns are in scaled units
+    agent = Agent(3, 2)
+    cfg = PPOConfig(reward_scale=True, on_epochs=0, batch_size=40, minibatch_size=40)
+    up = PPOUpdater(agent, cfg)
+    up.observe(b, 0.0)
+    scale = up.reward_scale
+    assert scale == pytest.approx(1.0 / g.std(), rel=1e-3)
+    # ... as the recompute's, which the replay server runs with the scale from the weights
+    logp, values = agent.evaluate(b.obs, b.actions)
+    end_v = agent.value(b.next_obs[b.seg_end])
+    ages = np.zeros(len(b), np.int64)
+    raw = recompute(b, ages, logp, values, end_v, RecomputeConfig())
+    scaled = recompute(b, ages, logp, values, end_v, RecomputeConfig(), scale)
+    assert not np.allclose(raw.returns, scaled.returns)
+    b_scaled = dataclasses.replace(b, rewards=scaled_rewards(b.rewards, scale).astype(np.float32))
+    np.testing.assert_allclose(
+        scaled.returns,
+        recompute(b_scaled, ages, logp, values, end_v, RecomputeConfig()).returns,
+        rtol=1e-5,
+        atol=1e-6,
+    )
+    stats = on_policy_stage(up, b, cfg, torch.Generator().manual_seed(0))
+    assert math.isfinite(stats["explained_variance"])
+
+
+def test_obs_norm_off_keeps_the_identity_normaliser() -> None:
+    rng = np.random.default_rng(0)
+    b = _batch(rng)
+    for on in (True, False):
+        agent = Agent(3, 2)
+        PPOUpdater(agent, PPOConfig(obs_norm=on)).observe(b, 0.0)
+        moved = not torch.allclose(agent.normalizer.mean, torch.zeros(3, dtype=torch.float64))
+        assert moved == on
+
+
+def test_linear_lr_schedule_anneals_with_progress() -> None:
+    agent = Agent(3, 2)
+    b = _batch(np.random.default_rng(0))
+    up = PPOUpdater(agent, PPOConfig(lr=1e-3, lr_schedule="linear"))
+    up.observe(b, 0.25)
+    assert up.opt.lr == pytest.approx(0.75e-3)
+    const = PPOUpdater(agent, PPOConfig(lr=1e-3))
+    const.observe(b, 0.25)
+    assert const.opt.lr == pytest.approx(1e-3)
+
+
+def test_policy_rho_cap_bounds_the_largest_draw_probability() -> None:
+    rng = np.random.default_rng(0)
+    b = _batch(rng, n=200)
+    logp = b.logp_mu.astype(np.float64) + rng.normal(0, 1.5, len(b))  # wide ratios
+    values = np.zeros(len(b))
+    end_v = np.zeros(int(b.seg_end.sum()))
+    ages = np.zeros(len(b), np.int64)
+    free = recompute(b, ages, logp, values, end_v, RecomputeConfig())
+    capped = recompute(b, ages, logp, values, end_v, RecomputeConfig(policy_rho_clip=1.5))
+    rho = np.exp(free.log_rho)
+    bound = 1.5 / np.minimum(rho, 1.5).sum()
+    assert free.policy_sampler().probabilities().max() > bound
+    assert capped.policy_sampler().probabilities().max() == pytest.approx(bound, rel=1e-9)
+    # the value sampler and the targets do not change
+    np.testing.assert_array_equal(free.vtrace_targets, capped.vtrace_targets)
