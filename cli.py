@@ -1,7 +1,8 @@
 """The `ppor` command line: a thin typer layer over the project's modules.
 
-Each area registers its own commands (``register(app, bench)``), so that this file stays a
-table of contents and the heavy imports (torch, mujoco, zenoh) happen only inside commands.
+Each area registers its own commands (``register(app)``; every benchmark in
+``bench.commands``), so that this file stays a table of contents and the heavy imports
+(torch, mujoco, zenoh) happen only inside commands.
 """
 
 from __future__ import annotations
@@ -23,26 +24,21 @@ app.add_typer(bench, name="bench", help="Benchmarks: recompute, learner, env, ur
 
 
 def _register_all() -> None:
-    from ppor.learner import commands as learner_commands
-
-    learner_commands.register(app, bench)
-    from ppor.experiments import commands as experiment_commands
-
-    experiment_commands.register(app, bench)
-    from ppor.service import processes as service_processes
-
-    service_processes.register(app, bench)
     from ppor.actor import commands as actor_commands
+    from ppor.bench import commands as bench_commands
+    from ppor.experiments import commands as experiment_commands
+    from ppor.learner import commands as learner_commands
     from ppor.service import commands as service_commands
+    from ppor.service import processes as service_processes
+    from ppor.ur5.link import commands as ur5_link_commands
 
-    actor_commands.register(app, bench)
-    service_commands.register(app, bench)
-    from ppor.ur5 import commands as ur5_commands
-
-    ur5_commands.register(app, bench)
-    from ppor.ur5 import link_commands
-
-    link_commands.register(app, bench)
+    learner_commands.register(app)
+    experiment_commands.register(app)
+    service_processes.register(app)
+    actor_commands.register(app)
+    service_commands.register(app)
+    ur5_link_commands.register(app)
+    bench_commands.register(bench)
 
 
 _register_all()

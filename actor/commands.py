@@ -87,6 +87,6 @@ def actor(
         raise typer.Exit(code)
 
 
-def register(app: typer.Typer, bench: typer.Typer) -> None:
+def register(app: typer.Typer) -> None:
     """Add ``ppor actor`` to ``app``."""
     app.command(help="Run the real-time actor process (sim or a real UR5).")(actor)

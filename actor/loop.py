@@ -31,7 +31,7 @@ from typing import Any, Protocol
 import gymnasium as gym
 import numpy as np
 
-from ppor.learner.networks import Agent
+from ppor.policy.networks import Agent
 from ppor.protocol.messages import RolloutChunk
 
 log = logging.getLogger("ppor.actor.loop")

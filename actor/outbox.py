@@ -16,7 +16,7 @@ import logging
 import threading
 import time
 
-from ppor.actor.clock import set_realtime_priority
+from ppor.clock import set_realtime_priority
 from ppor.protocol import keys
 from ppor.protocol.codec import MessageError
 from ppor.protocol.messages import Encoder, Inbox, Receiver, RolloutAck, RolloutChunk

@@ -30,7 +30,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ppor.actor.clock import FastClock, RealtimeClock, set_realtime_priority
 from ppor.actor.loop import (
     ActorLoop,
     EnvPaced,
@@ -40,12 +39,13 @@ from ppor.actor.loop import (
     PolicySlot,
 )
 from ppor.actor.outbox import ReliableOutbox
+from ppor.clock import FastClock, RealtimeClock, set_realtime_priority
 from ppor.errors import PporError
-from ppor.learner.networks import Agent
+from ppor.policy.networks import Agent
 from ppor.protocol import keys
 from ppor.protocol.messages import Control, Inbox, Received, Receiver, Weights
+from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport, TransportError
-from ppor.service.node import Node
 
 log = logging.getLogger("ppor.actor")
 
@@ -93,7 +93,7 @@ class ActorOptions:
 def open_transport(opts: ActorOptions, stop: threading.Event, what: str = "actor") -> Transport:
     """A zenoh session: a client of the hub by default, retried until the hub is up (or a
     stop); with `--listen` this process is the hub."""
-    from ppor.service.node import open_transport as open_bus
+    from ppor.protocol.node import open_transport as open_bus
 
     return open_bus(
         opts.listen,
@@ -115,11 +115,11 @@ def build_env(opts: ActorOptions) -> tuple[Any, Pacer, float]:
     if opts.robot == "ur5":
         if not opts.host:
             raise PporError("--robot ur5 needs --host (the controller, or the emulator)")
-        from ppor.ur5.link_env import make_ur5_link_env
+        from ppor.ur5.link.env import make_ur5_link_env
 
         env = make_ur5_link_env(opts.host, opts.port, opts.dashboard_port, seed=opts.seed)
         return env, EnvPaced(None), UR5_DT  # the controller's 125 Hz stream paces steps
-    from ppor.actor.envs import make_env
+    from ppor.envs.registry import make_env
 
     if opts.env == "ur5-sim":
         env = make_env("ur5-sim", opts.seed, clock=opts.clock)
@@ -225,7 +225,7 @@ class WeightsFeeder:
     def _agent_with(self, w: Weights) -> Agent:
         """An Agent holding `w`: a pooled one the loop no longer uses, refilled in place
         (0.1 ms) rather than a new one (3 ms of GIL-holding init), once the pool is full."""
-        from ppor.learner.weights import architecture_of, load_weights, weights_to_agent
+        from ppor.policy.weights import architecture_of, load_weights, weights_to_agent
 
         arch = architecture_of(w)
         if arch != self._pool_arch:

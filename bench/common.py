@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ppor.replay.buffer import Batch
+from ppor.replaymath.buffer import Batch
 
 
 def synthetic_batch(

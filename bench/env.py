@@ -49,7 +49,7 @@ def _stop_load(proc: mp.Process | None, affinity: set[int] | None) -> None:
 
 def bench_fast(cycles: int, seed: int) -> dict[str, Any]:
     """Env steps per second on one core, and the cost of a reset."""
-    from ppor.ur5.reacher import make_ur5_reacher
+    from ppor.ur5.sim.reacher import make_ur5_reacher
 
     env = make_ur5_reacher(seed=seed, clock="fast")
     actions = np.random.default_rng(seed).uniform(-1, 1, (cycles, 2)).astype(np.float32)
@@ -84,8 +84,8 @@ def bench_fast(cycles: int, seed: int) -> dict[str, Any]:
 def bench_realtime(cycles: int, seed: int, rt_priority: int = 10) -> dict[str, Any]:
     """Cycle period, jitter and overruns of the wall-clock-paced env over one long episode,
     paced under SCHED_FIFO at ``rt_priority`` like the actor (0: normal scheduling)."""
-    from ppor.actor.clock import clear_realtime_priority, set_realtime_priority
-    from ppor.ur5.reacher import make_ur5_reacher
+    from ppor.clock import clear_realtime_priority, set_realtime_priority
+    from ppor.ur5.sim.reacher import make_ur5_reacher
 
     env = make_ur5_reacher(seed=seed, clock="realtime", episode_steps=cycles)
     actions = np.random.default_rng(seed).uniform(-1, 1, (cycles, 2)).astype(np.float32)

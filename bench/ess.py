@@ -19,9 +19,9 @@ from ppor.bench.common import report
 from ppor.errors import PporError
 from ppor.learner.checkpoint import buffer_from_state, load_checkpoint
 from ppor.learner.trainer import RunSpec
-from ppor.learner.variants import evaluate_buffer
-from ppor.replay.buffer import ReplayBuffer
-from ppor.replay.recompute import recompute
+from ppor.policy.evaluation import evaluate_buffer
+from ppor.replaymath.buffer import ReplayBuffer
+from ppor.replaymath.recompute import recompute
 
 
 def command(

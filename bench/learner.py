@@ -15,9 +15,9 @@ import torch
 import typer
 
 from ppor.bench.common import report, synthetic_batch, time_median
-from ppor.learner.networks import Agent
 from ppor.learner.presets import PPOConfig
 from ppor.learner.variants import Variant, off_policy_stage, on_policy_stage
+from ppor.policy.networks import Agent
 
 
 def _sb3_trainer(batch, epochs: int, minibatch: int, seed: int):

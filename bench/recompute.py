@@ -11,11 +11,11 @@ import torch
 import typer
 
 from ppor.bench.common import report, synthetic_batch, time_median
-from ppor.learner.networks import Agent
 from ppor.learner.presets import PPOConfig
-from ppor.learner.variants import evaluate_buffer
-from ppor.replay.buffer import ReplayBuffer
-from ppor.replay.recompute import recompute
+from ppor.policy.evaluation import evaluate_buffer
+from ppor.policy.networks import Agent
+from ppor.replaymath.buffer import ReplayBuffer
+from ppor.replaymath.recompute import recompute
 
 
 def command(

@@ -22,8 +22,8 @@ from typing import Any
 
 from ppor.bench.common import report
 from ppor.errors import PporError
-from ppor.ur5.communicator import FaultEvent, LinkConfig, UR5Communicator
-from ppor.ur5.dashboard import DashboardClient
+from ppor.ur5.link.communicator import FaultEvent, LinkConfig, UR5Communicator
+from ppor.ur5.link.dashboard import DashboardClient
 
 FAULTS = (("pstop", "protective stop"), ("stall 0.4", "stale stream"), ("truncate", "malformed"))
 
@@ -32,7 +32,7 @@ FAULTS = (("pstop", "protective stop"), ("stall 0.4", "stale stream"), ("truncat
 def _emulator(firmware: float, in_process: bool) -> Iterator[tuple[int, int]]:
     """A local emulator; yields (realtime port, dashboard port)."""
     if in_process:
-        from ppor.ur5.emulator import EmulatorConfig, UR5Emulator
+        from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator
 
         emu = UR5Emulator(EmulatorConfig(port=0, dashboard_port=0, firmware=firmware)).start()
         try:
@@ -40,7 +40,7 @@ def _emulator(firmware: float, in_process: bool) -> Iterator[tuple[int, int]]:
         finally:
             emu.close()
         return
-    cmd = [sys.executable, "-m", "ppor.ur5.link_commands", "ur5-emulator"]
+    cmd = [sys.executable, "-m", "ppor.ur5.link.commands", "ur5-emulator"]
     cmd += ["--port", "0", "--dashboard-port", "0", "--firmware", str(firmware)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     try:

@@ -57,5 +57,5 @@ def experiment(
     print(f"curves: {out / 'curves.png'}  table: {out / 'results.md'}")
 
 
-def register(app: typer.Typer, bench: typer.Typer) -> None:
+def register(app: typer.Typer) -> None:
     app.command(help="Run the paper's comparison for several seeds: curves and tables.")(experiment)

@@ -42,7 +42,7 @@ def run_peer(algo: str, env_name: str, steps: int, seed: int, out: Path, log_eve
     from stable_baselines3 import PPO, SAC
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from ppor.actor.envs import make_env
+    from ppor.envs.registry import make_env
 
     torch.set_num_threads(1)
     out.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from ppor.errors import PporError
-from ppor.replay.buffer import Batch, ReplayBuffer
+from ppor.replaymath.buffer import Batch, ReplayBuffer
 
 
 def buffer_to_state(buffer: ReplayBuffer) -> list[dict[str, torch.Tensor]]:

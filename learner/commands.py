@@ -113,19 +113,5 @@ def _run_with_progress(trainer, quiet: bool) -> None:
         )
 
 
-def register(app: typer.Typer, bench: typer.Typer) -> None:
+def register(app: typer.Typer) -> None:
     app.command(help="Train in one process (serial mode, no Zenoh): PPO or PPO with Replay.")(train)
-    from ppor.bench import learner as bench_learner
-    from ppor.bench import recompute as bench_recompute
-
-    bench.command("recompute", help="Time the full recompute of ρ, λ'-returns and V-trace.")(
-        bench_recompute.command
-    )
-    from ppor.bench import ess as bench_ess
-
-    bench.command("ess", help="ESS of the IR samplers vs the trajectory-ratio horizon.")(
-        bench_ess.command
-    )
-    bench.command("learner", help="Time one PPO iteration and the off-policy stage (vs SB3).")(
-        bench_learner.command
-    )

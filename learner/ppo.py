@@ -10,11 +10,11 @@ from dataclasses import dataclass
 
 import torch
 
-from ppor.learner.networks import Agent
 from ppor.learner.optim import GroupAdam
 from ppor.learner.presets import PPOConfig
 from ppor.learner.return_normalizer import ReturnNormalizer
-from ppor.replay.buffer import Batch
+from ppor.policy.networks import Agent
+from ppor.replaymath.buffer import Batch
 
 
 def normalize_advantages(adv: torch.Tensor) -> torch.Tensor:

@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from ppor.errors import PporError
-from ppor.replay.recompute import RecomputeConfig
+from ppor.replaymath.recompute import RecomputeConfig
 
 VARIANTS = ("ppo", "replay")
 LR_SCHEDULES = ("constant", "linear")
@@ -66,7 +66,7 @@ class PPOConfig:
 
     def build_agent(self, obs_dim: int, act_dim: int):  # -> Agent
         """A fresh agent of this configuration's architecture."""
-        from ppor.learner.networks import Agent
+        from ppor.policy.networks import Agent
 
         return Agent(obs_dim, act_dim, self.hidden, self.state_std, self.log_std_min)
 

@@ -20,11 +20,11 @@ import numpy as np
 import torch
 
 from ppor.learner.checkpoint import load_checkpoint, save_checkpoint
-from ppor.learner.networks import Agent
 from ppor.learner.ppo import Minibatch, PPOUpdater
 from ppor.learner.presets import PPOConfig
 from ppor.learner.variants import iterate, minibatch_from_rows
-from ppor.learner.weights import agent_to_weights
+from ppor.policy.networks import Agent
+from ppor.policy.weights import agent_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import (
     BatchRequest,
@@ -35,11 +35,11 @@ from ppor.protocol.messages import (
     SampleRequest,
     new_request_id,
 )
+from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
-from ppor.replay.assembly import batch_from_message
-from ppor.replay.recompute import recompute_to_meta
-from ppor.replay.resampling import WeightStats
-from ppor.service.node import Node
+from ppor.replaymath.recompute import recompute_to_meta
+from ppor.replaymath.resampling import WeightStats
+from ppor.replaymath.wire import batch_from_message
 
 log = logging.getLogger("ppor.learner")
 

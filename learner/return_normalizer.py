@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ppor.replay.returns import discounted_returns
+from ppor.replaymath.returns import discounted_returns
 
 
 class ReturnNormalizer:

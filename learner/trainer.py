@@ -19,8 +19,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ppor.actor.collector import Collector, EpisodeRecord
-from ppor.actor.envs import make_env
+from ppor.envs.collector import Collector, EpisodeRecord
+from ppor.envs.registry import make_env
 from ppor.errors import PporError
 from ppor.learner.checkpoint import (
     buffer_from_state,
@@ -28,9 +28,9 @@ from ppor.learner.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from ppor.learner.networks import Agent
 from ppor.learner.presets import PPOConfig
 from ppor.learner.variants import Variant
+from ppor.policy.networks import Agent
 
 CSV_FIELDS = [
     "iteration",

@@ -13,24 +13,18 @@ from typing import Protocol
 import numpy as np
 import torch
 
-from ppor.learner.networks import Agent
 from ppor.learner.ppo import Minibatch, PPOUpdater, StatAccumulator
 from ppor.learner.presets import PPOConfig
-from ppor.replay.buffer import Batch, ReplayBuffer
-from ppor.replay.recompute import ReplaySnapshot, build_snapshot
-from ppor.replay.resampling import WeightStats
-from ppor.replay.returns import explained_variance, gae, next_values_from, scaled_rewards
+from ppor.policy.evaluation import evaluate_buffer
+from ppor.policy.networks import Agent
+from ppor.replaymath.buffer import Batch, ReplayBuffer
+from ppor.replaymath.recompute import ReplaySnapshot, build_snapshot
+from ppor.replaymath.resampling import WeightStats
+from ppor.replaymath.returns import explained_variance, gae, next_values_from, scaled_rewards
 
 
 def _t(x: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
-
-
-def evaluate_buffer(agent: Agent, flat: Batch) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """log π(a|s), V(s) for every row, and V at the segment ends' next observations."""
-    logp, values = agent.evaluate(flat.obs, flat.actions)
-    end_values = agent.value(flat.next_obs[flat.seg_end])
-    return logp, values, end_values
 
 
 def on_policy_stage(

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ppor.learner.variants import evaluate_buffer
-from ppor.learner.weights import load_weights, weights_to_agent
+from ppor.policy.evaluation import evaluate_buffer
+from ppor.policy.weights import load_weights, weights_to_agent
 from ppor.protocol import keys
 from ppor.protocol.messages import (
     BatchRequest,
@@ -34,16 +34,17 @@ from ppor.protocol.messages import (
     SampleRequest,
     Weights,
 )
+from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
-from ppor.replay.assembly import BatchAssembler, batch_from_message
-from ppor.replay.buffer import ReplayBuffer
-from ppor.replay.recompute import (
+from ppor.replay.assembly import BatchAssembler
+from ppor.replaymath.buffer import ReplayBuffer
+from ppor.replaymath.recompute import (
     RecomputeConfig,
     ReplaySnapshot,
     build_snapshot,
     recompute_from_meta,
 )
-from ppor.service.node import Node
+from ppor.replaymath.wire import batch_from_message
 
 log = logging.getLogger("ppor.replay")
 

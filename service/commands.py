@@ -26,6 +26,6 @@ def status(
         raise typer.Exit(code)
 
 
-def register(app: typer.Typer, bench: typer.Typer) -> None:
+def register(app: typer.Typer) -> None:
     """Add ``ppor status`` to ``app``."""
     app.command(help="Live console of a run: every process's stats and liveness.")(status)

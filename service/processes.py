@@ -40,7 +40,7 @@ def _stop_on_signals(stop) -> None:
 
 
 def _env_dims(env: str) -> tuple[int, int]:
-    from ppor.actor.envs import make_env
+    from ppor.envs.registry import make_env
 
     e = make_env(env, seed=0)
     dims = e.observation_space.shape[0], e.action_space.shape[0]
@@ -63,8 +63,8 @@ def replay(
 ) -> None:
     """The replay server: durable chunk log, batches, recompute, importance resampling."""
     from ppor.learner.commands import build_config
+    from ppor.protocol.node import open_transport
     from ppor.replay.server import ReplayServer, ReplayServerConfig
-    from ppor.service.node import open_transport
 
     _, cfg = build_config(
         env, variant, preset, dict(batch_size=batch_size, buffer_size=buffer_size)
@@ -115,7 +115,7 @@ def learner(
     """The learner: on-policy stage, off-policy stage from the replay server, weights out."""
     from ppor.learner.commands import build_config
     from ppor.learner.process import LearnerProcess, LearnerSpec
-    from ppor.service.node import open_transport
+    from ppor.protocol.node import open_transport
 
     _, cfg = build_config(env, variant, preset, knobs)
     _setup_logging(run_dir, "learner")
@@ -160,12 +160,7 @@ def run(
     raise typer.Exit(run_service(plan, cfg.batch_size, show_status=status))
 
 
-def register(app: typer.Typer, bench: typer.Typer) -> None:
+def register(app: typer.Typer) -> None:
     app.command(help="The main job: all processes on this machine, with the live status.")(run)
-    from ppor.bench import service as bench_service
-
-    bench.command("service", help="The three processes on loopback: actor real time.")(
-        bench_service.command
-    )
     app.command(help="The replay server: durable log, batches, recompute, resampling.")(replay)
     app.command(help="The learner: PPO / PPO with Replay, weights published over Zenoh.")(learner)

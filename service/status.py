@@ -338,7 +338,7 @@ def run_status(
     from rich.live import Live
 
     from ppor.errors import PporError
-    from ppor.service.node import open_transport
+    from ppor.protocol.node import open_transport
 
     try:
         keys.check_id(run, "run id")

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 import torch
 
-from ppor.actor.clock import FastClock
-from ppor.actor.envs import make_env
 from ppor.actor.loop import ActorLoop, LoopConfig, PolicyHandle, PolicySlot
 from ppor.actor.process import WeightsFeeder
-from ppor.learner.networks import Agent
-from ppor.learner.weights import agent_to_weights
+from ppor.clock import FastClock
+from ppor.envs.registry import make_env
+from ppor.policy.networks import Agent
+from ppor.policy.weights import agent_to_weights
 from ppor.protocol import keys
 from ppor.protocol.codec import pack
 from ppor.protocol.messages import Encoder, RolloutChunk, Stats, Weights, decode, encode

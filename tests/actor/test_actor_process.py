@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 import torch
 
-from ppor.learner.networks import Agent
-from ppor.learner.weights import agent_to_weights
+from ppor.policy.networks import Agent
+from ppor.policy.weights import agent_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import (
     Control,
@@ -166,13 +166,15 @@ def test_actor_streams_resends_until_acked_reports_stats_and_exits_clean(
         np.testing.assert_array_equal(nxt[:-1][same], obs[1:][same])
         assert len(set(ep.tolist())) == 6
 
-        # stats: the actor reports itself, including its resends and what is unacked
+        # stats: the actor reports itself, including its resends and what is unacked. A
+        # stats message published before the resends seen above is still a valid snapshot
+        # (steps 600, 12 unacked, fewer resends), so wait for one that counts them all.
         def reported() -> bool:
             hub.poll()
             v = hub.last_stats.values if hub.last_stats is not None else {}
-            return v.get("steps") == 600 and v.get("unacked") == 12
+            return v.get("steps") == 600 and v.get("unacked") == 12 and v.get("resent", 0) >= 12
 
-        assert wait_for(reported, 10)
+        assert wait_for(reported, 10), hub.last_stats
         s = hub.last_stats
         assert s is not None and s.role == "actor" and s.process_id == "t1"
         v = s.values

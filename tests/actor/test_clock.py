@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from ppor.actor.clock import CycleStats, FastClock, RealtimeClock, make_clock
+from ppor.clock import CycleStats, FastClock, RealtimeClock, make_clock
 
 
 def test_fast_clock_returns_at_once_and_counts_cycles() -> None:

@@ -12,14 +12,14 @@ import torch
 from ppor.errors import PporError
 from ppor.learner.commands import build_config
 from ppor.learner.knobs import KNOBS, split_overrides
-from ppor.learner.networks import Agent
 from ppor.learner.ppo import Minibatch, PPOUpdater, StatAccumulator
 from ppor.learner.presets import PPOConfig, get_preset
 from ppor.learner.return_normalizer import ReturnNormalizer
 from ppor.learner.variants import on_policy_stage
-from ppor.replay.buffer import Batch
-from ppor.replay.recompute import RecomputeConfig, recompute
-from ppor.replay.returns import discounted_returns, scaled_rewards
+from ppor.policy.networks import Agent
+from ppor.replaymath.buffer import Batch
+from ppor.replaymath.recompute import RecomputeConfig, recompute
+from ppor.replaymath.returns import discounted_returns, scaled_rewards
 
 # A value for each knob that differs from every preset's.
 NON_DEFAULT = {

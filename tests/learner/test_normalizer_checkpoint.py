@@ -6,8 +6,8 @@ import numpy as np
 import torch
 
 from ppor.learner.checkpoint import load_checkpoint, save_checkpoint
-from ppor.learner.networks import Agent
-from ppor.learner.normalizer import ObsNormalizer
+from ppor.policy.networks import Agent
+from ppor.policy.normalizer import ObsNormalizer
 
 
 def test_running_statistics_match_numpy() -> None:

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from ppor.learner.networks import Agent
 from ppor.learner.ppo import clipped_surrogate, clipped_value_loss, normalize_advantages
+from ppor.policy.networks import Agent
 
 
 def test_clipped_surrogate_hand_example() -> None:

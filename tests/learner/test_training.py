@@ -133,8 +133,8 @@ def test_cli_train_gym_env(tmp_path) -> None:
 
 def test_off_policy_stage_stops_at_target_kl() -> None:
     from ppor.bench.common import synthetic_batch
-    from ppor.learner.networks import Agent
     from ppor.learner.variants import Variant
+    from ppor.policy.networks import Agent
 
     rng = np.random.default_rng(0)
     base = dataclasses.replace(

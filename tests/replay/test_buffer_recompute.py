@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from ppor.bench.common import synthetic_batch
-from ppor.replay.buffer import Batch, ReplayBuffer
-from ppor.replay.recompute import RecomputeConfig, recompute
-from ppor.replay.returns import gae, next_values_from, vtrace
+from ppor.replaymath.buffer import Batch, ReplayBuffer
+from ppor.replaymath.recompute import RecomputeConfig, recompute
+from ppor.replaymath.returns import gae, next_values_from, vtrace
 
 
 def make(n: int, version: int, seed: int = 0) -> Batch:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from ppor.replay.resampling import ImportanceSampler, effective_sample_size
+from ppor.replaymath.resampling import ImportanceSampler, effective_sample_size
 
 
 def test_frequencies_proportional_to_weights_chi_square() -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ppor.replay.returns import (
+from ppor.replaymath.returns import (
     gae,
     lambda_decay,
     next_values_from,

@@ -9,8 +9,8 @@ import sys
 
 import numpy as np
 
-from ppor.learner.networks import Agent
-from ppor.learner.weights import agent_to_weights
+from ppor.policy.networks import Agent
+from ppor.policy.weights import agent_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import Encoder, Receiver, RolloutAck, RolloutChunk
 from ppor.protocol.transport import ZenohTransport, free_port, loopback_endpoint

@@ -9,13 +9,13 @@ import time
 import numpy as np
 import pytest
 
-from ppor.actor.collector import Collector
-from ppor.actor.envs import make_env
-from ppor.learner.networks import Agent
+from ppor.envs.collector import Collector
+from ppor.envs.registry import make_env
 from ppor.learner.presets import get_preset
 from ppor.learner.process import LearnerProcess, LearnerSpec
-from ppor.learner.variants import evaluate_buffer
-from ppor.learner.weights import agent_to_weights
+from ppor.policy.evaluation import evaluate_buffer
+from ppor.policy.networks import Agent
+from ppor.policy.weights import agent_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import (
     BatchRequest,
@@ -28,9 +28,9 @@ from ppor.protocol.messages import (
     SampleRequest,
 )
 from ppor.protocol.transport import InMemoryHub
-from ppor.replay.assembly import derive_seg_end
-from ppor.replay.recompute import RecomputeConfig, recompute, recompute_to_meta
 from ppor.replay.server import ReplayServer, ReplayServerConfig
+from ppor.replaymath.recompute import RecomputeConfig, recompute, recompute_to_meta
+from ppor.replaymath.wire import derive_seg_end
 
 RUN = "t"
 

@@ -7,8 +7,8 @@ import time
 from pathlib import Path
 
 from ppor.learner.checkpoint import load_checkpoint
-from ppor.learner.networks import Agent
 from ppor.learner.trainer import greedy_policy_return, random_policy_return
+from ppor.policy.networks import Agent
 from ppor.protocol import keys
 from ppor.protocol.messages import Receiver, Stats
 from ppor.protocol.transport import free_port

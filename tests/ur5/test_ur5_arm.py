@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from ppor.ur5.arm import JOINT_SPEED_LIMIT, TICK, ArmState, SafetyMode, SimulatedArm
-from ppor.ur5.kinematics import tool_vector
-from ppor.ur5.setups import UR5_DEFAULT
+from ppor.ur5.sim.arm import JOINT_SPEED_LIMIT, TICK, ArmState, SafetyMode, SimulatedArm
+from ppor.ur5.sim.kinematics import tool_vector
+from ppor.ur5.sim.setups import UR5_DEFAULT
 
 
 def _run(arm: SimulatedArm, seconds: float) -> list[ArmState]:

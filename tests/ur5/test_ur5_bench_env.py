@@ -8,9 +8,9 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
+from ppor.bench.commands import register
 from ppor.bench.env import run_env_bench
 from ppor.errors import PporError
-from ppor.ur5.commands import register
 
 
 def test_fast_bench_reports_steps_and_reset_cost() -> None:
@@ -29,7 +29,7 @@ def test_bench_rejects_unknown_env_and_mode() -> None:
 def test_cli_prints_exactly_one_json_line() -> None:
     app, bench = typer.Typer(), typer.Typer()
     app.add_typer(bench, name="bench")
-    register(app, bench)
+    register(bench)
     out = CliRunner().invoke(app, ["bench", "env", "--env", "ur5-sim", "--cycles", "50", "--json"])
     assert out.exit_code == 0, out.output
     lines = out.output.strip().splitlines()

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from ur5_link_support import TICK, emulator, free_port, link, wait_for
 
-from ppor.ur5.communicator import FaultKind, LinkConfig, LinkError, UR5Communicator
-from ppor.ur5.dashboard import DashboardClient, DashboardError, ProtectiveStopPolicy
-from ppor.ur5.setups import UR5_DEFAULT
+from ppor.ur5.link.communicator import FaultKind, LinkConfig, LinkError, UR5Communicator
+from ppor.ur5.link.dashboard import DashboardClient, DashboardError, ProtectiveStopPolicy
+from ppor.ur5.sim.setups import UR5_DEFAULT
 
 
 @pytest.mark.parametrize(("firmware", "size"), [(3.0, 1044), (3.3, 1060), (3.5, 1108)])

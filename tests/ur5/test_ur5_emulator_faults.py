@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from ur5_link_support import TICK, emulator, fault_packet_time, link, wait_for
 
-from ppor.ur5.communicator import FaultKind, UR5Communicator
-from ppor.ur5.link_arm import LinkArm, LinkFatal
-from ppor.ur5.setups import UR5_DEFAULT
-from ppor.ur5.urscript import format_speedj
+from ppor.ur5.link.arm import LinkArm, LinkFatal
+from ppor.ur5.link.communicator import FaultKind, UR5Communicator
+from ppor.ur5.link.urscript import format_speedj
+from ppor.ur5.sim.setups import UR5_DEFAULT
 
 MOVING = [0.0, 0.1, -0.1, 0.0, 0.0, 0.0]
 # Fast recovery settings for tests; the defaults (2 s unlock delay) are SenseAct's.
@@ -34,9 +34,13 @@ def only_kind(comm: UR5Communicator, kind: FaultKind) -> None:
 
 def assert_stopj_within_one_tick(emu, since: float, fault_time: float) -> None:  # type: ignore[no-untyped-def]
     """The first command the emulator received after the fault became visible is stopj, and
-    it arrived within one 8 ms tick."""
+    it arrived within one 8 ms tick.
+
+    The communicator reports the fault when it sends the stopj; the emulator's reader thread
+    logs it a moment later (later still on a loaded machine), so wait for that log first.
+    """
+    assert emu.wait_command("stopj", fault_time, 2.0) is not None, "no stopj after the fault"
     after = [c for c in emu.commands(since) if c.t >= fault_time]
-    assert after, "no command after the fault"
     first = after[0]
     assert first.kind == "stopj", [c.line for c in after[:3]]
     assert first.t - fault_time <= TICK, f"stopj took {1000 * (first.t - fault_time):.2f} ms"
@@ -227,7 +231,7 @@ def test_emulator_ignores_and_logs_other_urscript() -> None:
 
 
 def test_control_channel_injects_faults() -> None:
-    from ppor.ur5.dashboard import DashboardClient
+    from ppor.ur5.link.dashboard import DashboardClient
 
     with link(**FAST) as (emu, comm):
         client = DashboardClient("127.0.0.1", emu.dashboard_port)

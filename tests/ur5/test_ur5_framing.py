@@ -7,7 +7,7 @@ import struct
 import numpy as np
 import pytest
 
-from ppor.ur5.packets import PacketError, PacketFramer, build_packet, parse_packet
+from ppor.ur5.link.packets import PacketError, PacketFramer, build_packet, parse_packet
 
 
 def packets(size: int, n: int) -> list[bytes]:

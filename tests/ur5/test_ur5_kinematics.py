@@ -7,15 +7,15 @@ import math
 import mujoco
 import numpy as np
 
-from ppor.ur5.kinematics import (
+from ppor.ur5.sim.kinematics import (
     LINK_MASSES,
     forward,
     forward_position,
     rotvec_from_matrix,
     tool_vector,
 )
-from ppor.ur5.model import build_mjcf, load_model
-from ppor.ur5.setups import UR5_DEFAULT
+from ppor.ur5.sim.model import build_mjcf, load_model
+from ppor.ur5.sim.setups import UR5_DEFAULT
 
 
 def _rodrigues(rv: np.ndarray) -> np.ndarray:

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 from ur5_link_support import emulator, fault_packet_time, wait_for
 
-from ppor.ur5.link_env import make_ur5_link_env
-from ppor.ur5.safety import SafetyFault
-from ppor.ur5.setups import UR5_DEFAULT
+from ppor.ur5.link.env import make_ur5_link_env
+from ppor.ur5.sim.safety import SafetyFault
+from ppor.ur5.sim.setups import UR5_DEFAULT
 
 EPISODE = 25  # steps; a full 100-step episode is in the slow test below
 

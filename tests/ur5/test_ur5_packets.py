@@ -7,7 +7,7 @@ import struct
 import numpy as np
 import pytest
 
-from ppor.ur5.packets import (
+from ppor.ur5.link.packets import (
     LAYOUTS,
     PacketError,
     build_packet,

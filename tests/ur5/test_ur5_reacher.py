@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-from ppor.ur5.arm import SafetyMode, SimulatedArm
-from ppor.ur5.kinematics import forward_position
-from ppor.ur5.reacher import (
+from ppor.ur5.sim.arm import SafetyMode, SimulatedArm
+from ppor.ur5.sim.kinematics import forward_position
+from ppor.ur5.sim.reacher import (
     DT,
     ENV_ID,
     EPISODE_STEPS,
@@ -21,8 +21,8 @@ from ppor.ur5.reacher import (
     precision_reward,
     sample_target,
 )
-from ppor.ur5.safety import SafetyFault, sanitize_action
-from ppor.ur5.setups import UR5_DEFAULT
+from ppor.ur5.sim.safety import SafetyFault, sanitize_action
+from ppor.ur5.sim.setups import UR5_DEFAULT
 
 BOX_LOW, BOX_HIGH = UR5_DEFAULT.end_effector_low, UR5_DEFAULT.end_effector_high
 
@@ -44,7 +44,7 @@ def test_gymnasium_check_env_passes() -> None:
 
 
 def test_registered_id_makes_the_env() -> None:
-    env = gym.make(f"ppor.ur5.reacher:{ENV_ID}")
+    env = gym.make(f"ppor.ur5.sim.reacher:{ENV_ID}")
     obs, _ = env.reset(seed=0)
     assert obs.shape == (8,) and obs.dtype == np.float32
     assert isinstance(env.unwrapped, UR5Reacher2D)

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from ppor.ur5.urscript import (
+from ppor.ur5.link.urscript import (
     MoveJ,
     SpeedJ,
     StopJ,

@@ -8,8 +8,8 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from ppor.ur5.communicator import LinkConfig, UR5Communicator
-from ppor.ur5.emulator import EmulatorConfig, UR5Emulator
+from ppor.ur5.link.communicator import LinkConfig, UR5Communicator
+from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator
 
 TICK = 0.008
 

@@ -10,7 +10,7 @@ import enum
 from dataclasses import dataclass
 
 from ppor.errors import PporError
-from ppor.ur5.packets import layout_for_firmware
+from ppor.ur5.link.packets import layout_for_firmware
 
 __all__ = [
     "SAFETY_NAMES",

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ppor.ur5.kinematics import forward_position, forward_xyz
-from ppor.ur5.setups import UR5Setup
+from ppor.ur5.sim.kinematics import forward_position, forward_xyz
+from ppor.ur5.sim.setups import UR5Setup
 
 
 class SafetyFault(RuntimeError):

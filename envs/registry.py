@@ -62,7 +62,7 @@ def make_env(name: str, seed: int | None = None, **options: Any) -> gym.Env:
         gym.register_envs(gymnasium_robotics)
         env: gym.Env = GoalObservation(gym.make(FETCH_IDS[name], **options))
     elif name == "ur5-sim":
-        from ppor.ur5.reacher import make_ur5_reacher
+        from ppor.ur5.sim.reacher import make_ur5_reacher
 
         env = make_ur5_reacher(seed=seed, **options)
     elif name.startswith("gym:"):

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ppor.replay.buffer import Batch
-from ppor.replay.resampling import ImportanceSampler
-from ppor.replay.returns import (
+from ppor.replaymath.buffer import Batch
+from ppor.replaymath.resampling import ImportanceSampler
+from ppor.replaymath.returns import (
     gae,
     lambda_decay,
     next_values_from,

@@ -24,8 +24,8 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from ppor.ur5.dashboard import DashboardClient, DashboardError, ProtectiveStopPolicy
-from ppor.ur5.link_faults import (
+from ppor.ur5.link.dashboard import DashboardClient, DashboardError, ProtectiveStopPolicy
+from ppor.ur5.link.faults import (
     SAFETY_NAMES,
     FaultEvent,
     FaultKind,
@@ -33,13 +33,13 @@ from ppor.ur5.link_faults import (
     LinkError,
     LinkStats,
 )
-from ppor.ur5.packets import (
+from ppor.ur5.link.packets import (
     PacketError,
     PacketFramer,
     RealtimeState,
     parse_packet,
 )
-from ppor.ur5.urscript import URScriptError, format_movej, format_speedj, format_stopj
+from ppor.ur5.link.urscript import URScriptError, format_movej, format_speedj, format_stopj
 
 __all__ = [
     "FaultEvent",
@@ -356,8 +356,7 @@ class UR5Communicator:
             finally:
                 with self._send_lock:
                     self._sock = None
-                with contextlib.suppress(OSError):
-                    sock.close()
+                close_after_last_command(sock)
                 with self._lock:
                     self._connected = False
             if not self.config.reconnect:
@@ -542,3 +541,21 @@ class UR5Communicator:
                     return True
             time.sleep(0.01)
         return False
+
+
+def close_after_last_command(sock: socket.socket, drain_s: float = 0.1) -> None:
+    """Close so that the controller still reads the last command (a stopj, after a fault).
+
+    A plain close with unread input (the controller streams state at 125 Hz) sends a TCP
+    reset, and a reset lets the peer discard what it has not read yet. So: FIN after the
+    last command, read until the peer closes or ``drain_s`` passes, then close.
+    """
+    with contextlib.suppress(OSError):
+        sock.shutdown(socket.SHUT_WR)
+        deadline = time.monotonic() + drain_s
+        while (left := deadline - time.monotonic()) > 0:
+            readable, _, _ = select.select([sock], [], [], left)
+            if not readable or not sock.recv(65536):
+                break
+    with contextlib.suppress(OSError):
+        sock.close()

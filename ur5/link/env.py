@@ -1,6 +1,6 @@
 """The UR5-2D reacher on a real UR5 (or the emulator): what ``ppor actor --robot ur5`` calls.
 
-The reacher runs unchanged on a :class:`~ppor.ur5.link_arm.LinkArm`. The wrapper adds the
+The reacher runs unchanged on a :class:`~ppor.ur5.link.arm.LinkArm`. The wrapper adds the
 one thing the simulated arm never needs: a link fault (disconnect, stale stream, malformed
 packet, protective stop, e-stop) aborts the episode, as ``truncated`` with the faults in
 ``info["link_faults"]``. The communicator has already stopped the arm; the next ``reset``
@@ -17,7 +17,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ppor.ur5.link_arm import LinkArm, LinkDown, connect_ur5
+from ppor.ur5.link.arm import LinkArm, LinkDown, connect_ur5
 
 __all__ = ["LinkFaultAbort", "make_ur5_link_env"]
 
@@ -90,12 +90,12 @@ def make_ur5_link_env(
 ) -> gym.Env:
     """Connect to the controller at ``host`` and return the reacher driving it.
 
-    ``link_options`` go to :class:`~ppor.ur5.communicator.LinkConfig` (speedj_timeout,
+    ``link_options`` go to :class:`~ppor.ur5.link.communicator.LinkConfig` (speedj_timeout,
     stale_limit, ...); ``reacher_options`` to ``make_ur5_reacher`` (episode_steps, ...).
     The link paces the env (one tick per state packet), so the reacher's clock is "fast".
     Raises LinkError (a PporError) when the controller cannot be reached.
     """
-    from ppor.ur5.reacher import make_ur5_reacher
+    from ppor.ur5.sim.reacher import make_ur5_reacher
 
     link = connect_ur5(
         host, port, dashboard_port, firmware=firmware, wait=wait, **(link_options or {})

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ppor.learner.normalizer import ObsNormalizer
+from ppor.policy.normalizer import ObsNormalizer
 
 _LOG_2PI = math.log(2.0 * math.pi)
 

@@ -37,9 +37,9 @@ from enum import IntEnum
 import mujoco
 import numpy as np
 
-from ppor.ur5.kinematics import forward_position
-from ppor.ur5.model import SERVO_KP, SERVO_KV, TIMESTEP, load_model
-from ppor.ur5.setups import UR5_DEFAULT
+from ppor.ur5.sim.kinematics import forward_position
+from ppor.ur5.sim.model import SERVO_KP, SERVO_KV, TIMESTEP, load_model
+from ppor.ur5.sim.setups import UR5_DEFAULT
 
 TICK = 0.008
 SUBSTEPS = round(TICK / TIMESTEP)

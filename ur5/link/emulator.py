@@ -1,5 +1,5 @@
 """A UR controller emulator: the realtime (30003) and dashboard (29999) servers of a CB3,
-backed by the MuJoCo :class:`~ppor.ur5.arm.SimulatedArm`.
+backed by the MuJoCo :class:`~ppor.ur5.sim.arm.SimulatedArm`.
 
 It lets every test and demo run the real communicator over real TCP. Every 8 ms it ticks the
 arm and streams a state packet in the chosen firmware layout; it executes the speedj/stopj/
@@ -25,11 +25,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ppor.ur5.arm import TICK, ArmState, RobotMode, SafetyMode, SimulatedArm
-from ppor.ur5.dashboard import DashboardServer
-from ppor.ur5.packets import LAYOUTS, build_packet, layout_for_firmware
-from ppor.ur5.setups import UR5_DEFAULT
-from ppor.ur5.urscript import MoveJ, SpeedJ, StopJ, URScriptError, parse_command
+from ppor.ur5.link.dashboard import DashboardServer
+from ppor.ur5.link.packets import LAYOUTS, build_packet, layout_for_firmware
+from ppor.ur5.link.urscript import MoveJ, SpeedJ, StopJ, URScriptError, parse_command
+from ppor.ur5.sim.arm import TICK, ArmState, RobotMode, SafetyMode, SimulatedArm
+from ppor.ur5.sim.setups import UR5_DEFAULT
 
 __all__ = [
     "FAULT_KINDS",

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ppor.learner.networks import Agent
+from ppor.policy.networks import Agent
 from ppor.protocol.messages import Weights
 
 

@@ -16,7 +16,7 @@ import math
 import mujoco
 import numpy as np
 
-from ppor.ur5.kinematics import DH_A, DH_ALPHA, DH_D, LINK_MASSES
+from ppor.ur5.sim.kinematics import DH_A, DH_ALPHA, DH_D, LINK_MASSES
 
 JOINT_NAMES = (
     "shoulder_pan",

@@ -1,6 +1,6 @@
-"""CLI registration of the UR5 link: ``ppor ur5-emulator`` and ``ppor bench ur5-link``.
+"""CLI registration of the UR5 link: ``ppor ur5-emulator``.
 
-Also runnable as ``python -m ppor.ur5.link_commands ur5-emulator ...``, which the benchmark
+Also runnable as ``python -m ppor.ur5.link.commands ur5-emulator ...``, which the benchmark
 uses to put the emulator in its own process (its own GIL, as a real controller would be).
 """
 
@@ -40,7 +40,7 @@ def ur5_emulator(
     """
     import logging
 
-    from ppor.ur5.emulator import EmulatorConfig, UR5Emulator, parse_fault_spec, serve
+    from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator, parse_fault_spec, serve
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
@@ -76,30 +76,17 @@ def ur5_emulator(
         emu.close()
 
 
-def bench_ur5_link(
-    ticks: int = typer.Option(10_000, "--ticks", help="Controller ticks (8 ms) to measure."),
-    firmware: float = typer.Option(3.5, "--firmware", help="Emulated controller firmware."),
-    in_process: bool = typer.Option(
-        False, "--in-process", help="Run the emulator in this process (shares the GIL)."
-    ),
-    as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON line."),
-) -> None:
-    """Run the communicator against a local emulator: command-stream gaps and stop latency."""
-    from ppor.bench.ur5_link import render, run_ur5_link_bench
-
-    result = run_ur5_link_bench(ticks, firmware=firmware, in_process=in_process)
-    render(result, as_json)
-
-
-def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add ``ur5-emulator`` to ``app`` and ``ur5-link`` to the ``bench`` group."""
+def register(app: typer.Typer) -> None:
+    """Add ``ur5-emulator`` to ``app``."""
     app.command("ur5-emulator")(ur5_emulator)
-    bench.command("ur5-link")(bench_ur5_link)
 
 
 if __name__ == "__main__":
     _app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    _bench = typer.Typer()
-    register(_app, _bench)
-    _app.add_typer(_bench, name="bench")
+
+    @_app.callback()
+    def _group() -> None:
+        """Keep ``ur5-emulator`` a subcommand name, as under ``ppor``."""
+
+    register(_app)
     _app()

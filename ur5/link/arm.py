@@ -1,4 +1,4 @@
-"""The communicator behind :class:`~ppor.ur5.arm.SimulatedArm`'s interface.
+"""The communicator behind :class:`~ppor.ur5.sim.arm.SimulatedArm`'s interface.
 
 ``make_ur5_reacher(arm=...)`` accepts any backend with SimulatedArm's method names, so the
 UR5-2D reacher runs unchanged on a real robot or the emulator: ``tick()`` blocks until the
@@ -21,10 +21,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from ppor.errors import PporError
-from ppor.ur5.arm import TICK, ArmState
-from ppor.ur5.communicator import FaultEvent, LinkConfig, LinkError, UR5Communicator
-from ppor.ur5.packets import RealtimeState
-from ppor.ur5.safety import SafetyFault
+from ppor.ur5.link.communicator import FaultEvent, LinkConfig, LinkError, UR5Communicator
+from ppor.ur5.link.packets import RealtimeState
+from ppor.ur5.sim.arm import TICK, ArmState
+from ppor.ur5.sim.safety import SafetyFault
 
 __all__ = ["LinkArm", "LinkDown", "LinkFatal", "connect_ur5", "to_arm_state"]
 

@@ -15,7 +15,7 @@ the state fields ``time``, ``q_actual``, ``qd_actual``, ``q_target``, ``qd_targe
 ``safety_mode``. A backend whose ``tick()`` blocks on the robot's 125 Hz stream paces itself:
 use the ``fast`` clock with it.
 
-Gymnasium: ``gym.make("ppor.ur5.reacher:ppor/UR5Reacher2D-v0")`` imports and makes it.
+Gymnasium: ``gym.make("ppor.ur5.sim.reacher:ppor/UR5Reacher2D-v0")`` imports and makes it.
 """
 
 from __future__ import annotations
@@ -26,11 +26,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from ppor.actor.clock import FastClock, RealtimeClock, make_clock
-from ppor.ur5.arm import TICK, SafetyMode, SimulatedArm
-from ppor.ur5.kinematics import forward_xyz
-from ppor.ur5.safety import SafetyFault, SafetyGuard, in_box, sanitize_action
-from ppor.ur5.setups import UR5_DEFAULT, UR5Setup
+from ppor.clock import FastClock, RealtimeClock, make_clock
+from ppor.ur5.sim.arm import TICK, SafetyMode, SimulatedArm
+from ppor.ur5.sim.kinematics import forward_xyz
+from ppor.ur5.sim.safety import SafetyFault, SafetyGuard, in_box, sanitize_action
+from ppor.ur5.sim.setups import UR5_DEFAULT, UR5Setup
 
 ENV_ID = "ppor/UR5Reacher2D-v0"
 JOINTS = np.array([1, 2])  # shoulder lift, elbow

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
-from ppor.learner.networks import Agent
-from ppor.replay.buffer import Batch
+from ppor.policy.networks import Agent
+from ppor.replaymath.buffer import Batch
 
 
 @dataclass(frozen=True)

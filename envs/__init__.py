@@ -1,0 +1,1 @@
+"""The environments a user names with --env, and the collector that steps them."""

@@ -1,0 +1,1 @@
+"""The policy every process shares: networks, observation normaliser, weights messages."""

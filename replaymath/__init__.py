@@ -1,0 +1,1 @@
+"""Replay maths and batch types: GAE, λ-decay, V-trace, importance resampling, the buffer."""

@@ -1,0 +1,1 @@
+"""The simulated UR5: MJCF model, controller-level arm, kinematics, safety and the reacher task."""
