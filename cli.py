@@ -45,9 +45,9 @@ _register_all()
 
 
 def main() -> None:
-    """Entry point: run the app, turning PporError into a one-line message."""
+    """Entry point: one line on stderr and exit code 2 for every usage or PporError."""
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)
     except PporError as exc:
         print(f"ppor: error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -56,13 +56,28 @@ def main() -> None:
         sys.exit(130)
     except KeyboardInterrupt:
         sys.exit(130)
-    except Exception as exc:  # click usage errors carry their own exit code
-        import click
+    except Exception as exc:
+        if not _is_usage_error(exc):
+            raise
+        sys.exit(_report_usage_error(exc))
+    sys.exit(code if isinstance(code, int) else 0)
 
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
-        raise
+
+def _is_usage_error(exc: Exception) -> bool:
+    """typer's command-line errors, whether it vendors click (0.29+) or depends on it: they
+    carry an exit code and a one-line message."""
+    return hasattr(exc, "exit_code") and callable(getattr(exc, "format_message", None))
+
+
+def _report_usage_error(exc: Exception) -> int:
+    ctx = getattr(exc, "ctx", None)
+    if type(exc).__name__ == "NoArgsIsHelpError" and ctx is not None:
+        print(ctx.get_help())  # a bare `ppor` (or `ppor bench`): the help, not an error
+        return 0
+    where = ctx.command_path if ctx is not None else "ppor"
+    message = " ".join(str(exc.format_message()).split())
+    print(f"{where}: error: {message} (see {where} --help)", file=sys.stderr)
+    return int(exc.exit_code) if exc.exit_code else 2
 
 
 if __name__ == "__main__":

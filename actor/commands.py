@@ -7,6 +7,8 @@ from pathlib import Path
 
 import typer
 
+from ppor.protocol.run_folder import DEFAULT_RUN
+
 
 def actor(
     robot: str = typer.Option("sim", "--robot", help="sim (MuJoCo) or ur5 (a real UR5/emulator)."),
@@ -21,7 +23,7 @@ def actor(
     clock: str = typer.Option(
         "realtime", "--clock", help="realtime (paced to dt) or fast (as fast as possible)."
     ),
-    run: str = typer.Option("default", "--run", help="Run id: the key prefix ppor/<run>/v1."),
+    run: str = typer.Option(DEFAULT_RUN, "--run", help="Run id: the key prefix ppor/<run>/v1."),
     actor_id: str | None = typer.Option(
         None, "--actor-id", help="Id of this actor (default <robot>-<pid>); unique per run."
     ),

@@ -45,6 +45,7 @@ from ppor.policy.networks import Agent
 from ppor.protocol import keys
 from ppor.protocol.messages import Control, Inbox, Received, Receiver, Weights
 from ppor.protocol.node import Node
+from ppor.protocol.run_folder import DEFAULT_RUN
 from ppor.protocol.transport import Transport, TransportError
 
 log = logging.getLogger("ppor.actor")
@@ -65,7 +66,7 @@ class ActorOptions:
     host: str | None = None
     port: int = 30003
     dashboard_port: int = 29999
-    run: str = "default"
+    run: str = DEFAULT_RUN
     actor_id: str | None = None  # default: "<robot>-<pid>"
     listen: list[str] = field(default_factory=list)
     connect: list[str] = field(default_factory=list)

@@ -6,11 +6,13 @@ over every transition in the buffer.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import torch
 import typer
 
-from ppor.bench.common import report, synthetic_batch, time_median
+from ppor.bench.common import report, synthetic_batch
 from ppor.learner.presets import PPOConfig
 from ppor.policy.evaluation import evaluate_buffer
 from ppor.policy.networks import Agent
@@ -41,25 +43,22 @@ def command(
     repeats = repeats or (30 if size <= 100_000 else 5)
     flat, ages = buf.flat(), buf.ages()
 
-    def nets() -> tuple:
-        return evaluate_buffer(agent, flat)
-
-    logp, values, end_values = nets()
-
-    def maths() -> None:
-        r = recompute(flat, ages, logp, values, end_values, cfg.recompute)
-        r.policy_sampler()
-        r.value_sampler()
-
-    def full_recompute() -> None:
+    def one_recompute() -> tuple[float, float]:
+        """One full recompute; returns (networks, maths) seconds of this same run."""
+        t0 = time.perf_counter()
         lp, v, ev = evaluate_buffer(agent, flat)
+        t1 = time.perf_counter()
         r = recompute(flat, ages, lp, v, ev, cfg.recompute)
         r.policy_sampler()
         r.value_sampler()
+        return t1 - t0, time.perf_counter() - t1
 
-    full, _ = time_median(full_recompute, repeats)
-    t_nets, _ = time_median(nets, repeats)
-    t_maths, _ = time_median(maths, repeats)
+    one_recompute()  # warm-up
+    # The parts are timed inside the same repetitions as the total, so neither median can
+    # exceed the total's (medians of separate runs could).
+    parts = np.array([one_recompute() for _ in range(repeats)])
+    t_nets, t_maths = (float(np.median(parts[:, i])) for i in range(2))
+    full = float(np.median(parts.sum(axis=1)))
     payload = {
         "bench": "recompute",
         "size": size,

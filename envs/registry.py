@@ -54,12 +54,21 @@ def _check_boxes(env: gym.Env, name: str) -> None:
         raise PporError(f"env {name!r} needs a flat Box action space, it has {act}")
 
 
+def _gymnasium_robotics():  # -> module
+    """Import gymnasium-robotics without its import-time notice about the Adroit tasks
+    (printed to stderr by 1.4.x on every import; ppor uses none of them)."""
+    import contextlib
+    import io
+
+    with contextlib.redirect_stderr(io.StringIO()):
+        import gymnasium_robotics
+    return gymnasium_robotics
+
+
 def make_env(name: str, seed: int | None = None, **options: Any) -> gym.Env:
     """Build the env named ``name``: fetchreach, fetchreach-dense, ur5-sim or gym:<id>."""
     if name in FETCH_IDS:
-        import gymnasium_robotics
-
-        gym.register_envs(gymnasium_robotics)
+        gym.register_envs(_gymnasium_robotics())
         env: gym.Env = GoalObservation(gym.make(FETCH_IDS[name], **options))
     elif name == "ur5-sim":
         from ppor.ur5.sim.reacher import make_ur5_reacher

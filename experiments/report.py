@@ -231,7 +231,8 @@ def plot_runs(out: Path, variants: list[str], seeds: list[int], steps: int, path
         ax.set_title(v, fontsize=10)
         ax.set_xlim(0, steps)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.lines:
+            ax.legend(fontsize=7)
     for ax in axes.flat[len(variants) :]:
         ax.set_visible(False)
     fig.supxlabel("environment transitions")

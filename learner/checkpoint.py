@@ -52,10 +52,29 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: Path) -> dict[str, Any]:
+def load_checkpoint(path: Path, require: tuple[str, ...] = ("agent",)) -> dict[str, Any]:
+    """The checkpoint's state; a missing, damaged or foreign file is one PporError line."""
     if not path.exists():
         raise PporError(f"no checkpoint at {path}")
     try:
-        return torch.load(path, weights_only=True)
+        state = torch.load(path, weights_only=True)
     except Exception as exc:  # corrupt or foreign file
-        raise PporError(f"cannot read checkpoint {path}: {exc}") from None
+        detail = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        detail = detail.split(". ")[0].rstrip(".")[:100]  # torch's first sentence says it
+        why = type(exc).__name__ + (f": {detail}" if detail else "")
+        raise PporError(
+            f"cannot read checkpoint {path}: damaged or not a ppor checkpoint ({why})"
+        ) from None
+    if not isinstance(state, dict) or any(k not in state for k in require):
+        missing = [k for k in require if not isinstance(state, dict) or k not in state]
+        raise PporError(f"{path} is not a ppor checkpoint (no {', '.join(missing)} entry)")
+    return state
+
+
+def load_agent_state(agent: torch.nn.Module, state: dict[str, Any], path: Path) -> None:
+    """Load a checkpoint's agent, or say in one line why it does not fit this run."""
+    try:
+        agent.load_state_dict(state["agent"])
+    except (RuntimeError, KeyError) as exc:
+        first = str(exc).strip().splitlines()[0][:160]
+        raise PporError(f"checkpoint {path} does not fit this run's networks: {first}") from None

@@ -9,7 +9,7 @@ from pathlib import Path
 import typer
 
 from ppor.errors import PporError
-from ppor.learner.knobs import with_knobs
+from ppor.learner.knobs import flag_of, with_knobs
 from ppor.learner.presets import PRESETS
 
 PRESET_HELP = "hyper-parameter preset: " + ", ".join(PRESETS)
@@ -35,15 +35,21 @@ def build_config(env: str, variant: str, preset: str | None, knobs: dict | None 
 
 @with_knobs
 def train(
-    env: str = typer.Option(
-        "fetchreach-dense", help="fetchreach, fetchreach-dense, ur5-sim or gym:<id>"
+    env: str | None = typer.Option(
+        None, help="fetchreach, fetchreach-dense (default), ur5-sim or gym:<id>"
     ),
-    variant: str = typer.Option("replay", help="ppo (on-policy only) or replay (Algorithm 2)"),
-    steps: int = typer.Option(150_000, min=1, help="environment transitions to collect"),
-    seed: int = typer.Option(0, help="seed of networks, env and sampling"),
+    variant: str | None = typer.Option(
+        None, help="ppo (on-policy only) or replay (Algorithm 2, default)"
+    ),
+    steps: int | None = typer.Option(
+        None, min=1, help="environment transitions to collect (default 150000)"
+    ),
+    seed: int | None = typer.Option(None, help="seed of networks, env and sampling (default 0)"),
     out: Path | None = typer.Option(None, help="run folder (default runs/ENV-VARIANT-sSEED)"),
     preset: str | None = typer.Option(None, help=PRESET_HELP),
-    resume: bool = typer.Option(False, help="continue the run in --out from its checkpoint"),
+    resume: bool = typer.Option(
+        False, help="continue the run in --out; flags that differ from it are refused"
+    ),
     threads: int = typer.Option(1, min=1, help="torch CPU threads"),
     quiet: bool = typer.Option(False, help="no progress bar"),
     knobs: dict | None = None,
@@ -51,24 +57,59 @@ def train(
     """Train in one process (serial mode, no Zenoh): PPO or PPO with Replay."""
     from ppor.learner.trainer import RunSpec, Trainer
 
-    out = out or Path("runs") / f"{env.replace(':', '_')}-{variant}-s{seed}"
     if resume:
-        spec = _resumed_spec(out, env, steps)
+        if out is None:
+            raise PporError("--resume needs --out: the run folder to continue")
+        given = dict(env=env, variant=variant, seed=seed, preset=preset)
+        spec = resumed_spec(out, given, knobs or {}, steps)
     else:
+        env, variant = env or "fetchreach-dense", variant or "replay"
+        seed = 0 if seed is None else seed
+        out = out or Path("runs") / f"{env.replace(':', '_')}-{variant}-s{seed}"
         name, cfg = build_config(env, variant, preset, knobs)
-        spec = RunSpec(env, steps, seed, str(out), cfg, name, threads)
+        spec = RunSpec(env, steps or 150_000, seed, str(out), cfg, name, threads)
     trainer = Trainer(spec, resume=resume)
     _run_with_progress(trainer, quiet)
 
 
-def _resumed_spec(out: Path, env: str, steps: int):
+def resumed_spec(out: Path, given: dict, knobs: dict, steps: int | None):
+    """The run saved in ``out``, moved there or not: its own settings, in this folder.
+
+    A flag given on the command line must agree with what the run was started with: a run
+    cannot change its env or hyper-parameters halfway. Only ``--steps`` may extend it.
+    """
+    from ppor.learner.knobs import split_overrides
     from ppor.learner.trainer import RunSpec
 
     cfg_path = out / "config.json"
-    if not cfg_path.exists():
+    if not cfg_path.is_file():
         raise PporError(f"nothing to resume in {out}: no config.json")
-    saved = RunSpec.from_dict(json.loads(cfg_path.read_text()))
-    return dataclasses.replace(saved, total_steps=max(steps, saved.total_steps))
+    try:
+        saved = RunSpec.from_dict(json.loads(cfg_path.read_text()))
+    except (ValueError, KeyError, TypeError) as exc:
+        raise PporError(f"{cfg_path} is not a ppor train config: {exc}") from None
+    over, rc_over = split_overrides(knobs)
+    run_values = dict(env=saved.env, variant=saved.config.variant, seed=saved.seed)
+    run_values["preset"] = saved.preset
+    refuse_conflicts(out, run_values, {k: v for k, v in given.items() if v is not None})
+    refuse_conflicts(out, dataclasses.asdict(saved.config), over)
+    refuse_conflicts(out, dataclasses.asdict(saved.config.recompute), rc_over)
+    total = saved.total_steps if steps is None else steps
+    return dataclasses.replace(saved, out=str(out), total_steps=total)
+
+
+def refuse_conflicts(folder: Path, saved: dict, given: dict) -> None:
+    """PporError naming the saved value of the first given flag that differs from it."""
+    for key, value in given.items():
+        old = saved.get(key)
+        if isinstance(old, list):
+            old = tuple(old)
+        if value != old:
+            flag = flag_of(key)
+            raise PporError(
+                f"{flag} {value!r} conflicts with the run in {folder}, which has {key}={old!r};"
+                " drop the flag to continue that run, or start a new one with another --out"
+            )
 
 
 def _run_with_progress(trainer, quiet: bool) -> None:

@@ -130,6 +130,11 @@ def with_knobs(fn: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
+def flag_of(dest: str) -> str:
+    """The command-line spelling of a knob or of a plain option named ``dest``."""
+    return _BY_DEST[dest].option if dest in _BY_DEST else "--" + dest.replace("_", "-")
+
+
 def split_overrides(knobs: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
     """(PPOConfig overrides, RecomputeConfig overrides) of the knobs that were given."""
     cfg: dict[str, Any] = {}

@@ -8,7 +8,7 @@ Every iteration ends with a checkpoint, so a killed learner resumes where it sto
 
 from __future__ import annotations
 
-import csv
+import json
 import logging
 import threading
 import time
@@ -19,9 +19,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from ppor.learner.checkpoint import load_checkpoint, save_checkpoint
+from ppor.errors import PporError
+from ppor.learner.checkpoint import load_agent_state, load_checkpoint, save_checkpoint
 from ppor.learner.ppo import Minibatch, PPOUpdater
 from ppor.learner.presets import PPOConfig
+from ppor.learner.progress import SERVICE_FIELDS, EpisodeReturns, ProgressLog
 from ppor.learner.variants import iterate, minibatch_from_rows
 from ppor.policy.networks import Agent
 from ppor.policy.weights import agent_to_weights
@@ -42,12 +44,6 @@ from ppor.replaymath.resampling import WeightStats
 from ppor.replaymath.wire import batch_from_message
 
 log = logging.getLogger("ppor.learner")
-
-LEARNER_CSV = (
-    "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction",
-    "explained_variance", "off_policy_loss", "off_value_loss", "off_approx_kl",
-    "ess_frac_policy", "ess_frac_value", "off_epochs_run", "policy_lag",
-)  # fmt: skip
 
 
 class RemoteReplaySource:
@@ -140,6 +136,16 @@ class LearnerSpec:
     seed: int
     run_dir: Path
     max_policy_lag: int | None = None  # iterations; older batches skip the on-policy stage
+    env: str = ""  # for config.json: what `ppor eval` rebuilds the env from
+    preset: str = ""
+
+    def to_dict(self, run: str) -> dict[str, Any]:
+        """``config.json`` of a service run folder (``ppor train``'s keys where they apply)."""
+        return {
+            "kind": "service", "run": run, "env": self.env, "total_steps": self.total_steps,
+            "seed": self.seed, "preset": self.preset, "max_policy_lag": self.max_policy_lag,
+            "obs_dim": self.obs_dim, "act_dim": self.act_dim, "config": self.cfg.to_dict(),
+        }  # fmt: skip
 
 
 class LearnerProcess:
@@ -170,10 +176,19 @@ class LearnerProcess:
         self.last_stats: dict[str, float] = {}
         self.updates = 0
         self._t0 = time.monotonic()
+        self.wall_offset = 0.0  # wall time of earlier sessions of this run
+        self.episodes = EpisodeReturns()
         self._stop = threading.Event()
         self.ckpt = Path(spec.run_dir) / self.CHECKPOINT
-        if resume and self.ckpt.exists():
+        resumed = resume and self.ckpt.exists()
+        if resumed:
             self._resume()
+        elif self.ckpt.exists():
+            raise PporError(f"{spec.run_dir} already holds a learner checkpoint; pass --resume")
+        run_dir = Path(spec.run_dir)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(spec.to_dict(run), indent=2) + "\n")
+        self.progress = ProgressLog(run_dir, append=resumed, extra_fields=SERVICE_FIELDS)
         self.node = Node(transport, run, "learner", process_id, self._stats)
         self.source = RemoteReplaySource(
             transport, self.node, self.agent, self.cfg, self.rng, self._stop
@@ -206,12 +221,24 @@ class LearnerProcess:
 
     def _resume(self) -> None:
         st = load_checkpoint(self.ckpt)
-        self.agent.load_state_dict(st["agent"])
+        saved = st.get("config", {})
+        mine = self.cfg.to_dict()
+        differ = [k for k in mine if k in saved and _plain(saved[k]) != _plain(mine[k])]
+        if differ:
+            k = differ[0]
+            raise PporError(
+                f"{self.ckpt} was trained with {k}={saved[k]!r}, this learner has {mine[k]!r}; "
+                "drop the flag to continue that run, or start a new one in another --run-dir"
+            )
+        load_agent_state(self.agent, st, self.ckpt)
         self.updater.load_state_dict(st["updater"])
         self.gen.set_state(st["gen"])
         self.rng.bit_generator.state = st["rng"]
         self.version, self.iteration = int(st["version"]), int(st["iteration"])
         self.last_batch, self.steps = int(st["last_batch"]), int(st["steps"])
+        self.wall_offset = float(st.get("wall_s", 0.0))
+        if "episodes" in st:
+            self.episodes.load_state_dict(st["episodes"])
         log.info("resumed at iteration %d (weights v%d, batch %d)", *self._pos())
 
     def _pos(self) -> tuple[int, int, int]:
@@ -229,9 +256,15 @@ class LearnerProcess:
                 "iteration": self.iteration,
                 "last_batch": self.last_batch,
                 "steps": self.steps,
+                "wall_s": self.wall_s(),
+                "episodes": self.episodes.state_dict(),
                 "config": self.cfg.to_dict(),
             },
         )
+
+    def wall_s(self) -> float:
+        """Wall time of this run over all of the learner's sessions."""
+        return self.wall_offset + time.monotonic() - self._t0
 
     # -- loop ---------------------------------------------------------------------------------
     def next_batch(self, timeout: float = 0.5) -> OnPolicyBatch | None:
@@ -279,24 +312,23 @@ class LearnerProcess:
         self.publish_weights(stage="final")
         self.last_batch = msg.batch_id
         self.steps = msg.total_transitions
+        done = np.asarray(msg.terminated) | np.asarray(msg.truncated)
+        self.episodes.add(msg.actors, msg.actor_index, msg.episode_id, msg.reward, done)
         self.save()
-        self._log_row(stats)
         return stats
 
-    def _log_row(self, stats: dict[str, Any]) -> None:
-        """One CSV row per iteration in the run folder, like the serial trainer's progress."""
-        path = Path(self.spec.run_dir) / "learner.csv"
-        row = {
-            "iteration": self.iteration, "steps": self.steps, "version": self.version,
-            "batch": self.last_batch, "wall_s": time.monotonic() - self._t0,
-        }  # fmt: skip
-        row.update({k: stats.get(k, "") for k in LEARNER_CSV})
-        new = not path.exists()
-        with open(path, "a", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=list(row))
-            if new:
-                w.writeheader()
-            w.writerow(row)
+    def log_row(self, stats: dict[str, Any], iteration_s: float, rows: int) -> None:
+        """One row per iteration in progress.csv and TensorBoard, like the serial trainer;
+        success is not in the rollouts, so it stays empty."""
+        self.progress.write(
+            {
+                **stats,
+                "iteration": self.iteration, "steps": self.steps,
+                "episodes": self.episodes.total, "mean_return_100": self.episodes.mean(),
+                "iteration_s": iteration_s, "steps_per_s": rows / max(iteration_s, 1e-9),
+                "wall_s": self.wall_s(), "version": self.version, "batch": self.last_batch,
+            }
+        )  # fmt: skip
 
     def run_forever(self) -> None:
         """Learn until ``total_steps`` transitions were consumed or a stop arrives."""
@@ -312,6 +344,7 @@ class LearnerProcess:
             except InterruptedError:
                 break
             stats["iteration_s"] = time.monotonic() - t0
+            self.log_row(stats, stats["iteration_s"], len(msg))
             self.last_stats = stats
             self.node.publish_stats()
             log.info(
@@ -352,5 +385,15 @@ class LearnerProcess:
         """Release the bus; the last completed iteration's checkpoint is already on disk."""
         for d in self._decls:
             d.close()
+        self.progress.close()
         self.node.publish_stats()
         self.node.close()
+
+
+def _plain(v: Any) -> Any:
+    """A config value as JSON would give it back (tuples are lists)."""
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v

@@ -6,9 +6,7 @@ reference an asynchronous run is compared with at equal transitions.
 
 from __future__ import annotations
 
-import csv
 import json
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,40 +23,14 @@ from ppor.errors import PporError
 from ppor.learner.checkpoint import (
     buffer_from_state,
     buffer_to_state,
+    load_agent_state,
     load_checkpoint,
     save_checkpoint,
 )
 from ppor.learner.presets import PPOConfig
+from ppor.learner.progress import ProgressLog
 from ppor.learner.variants import Variant
 from ppor.policy.networks import Agent
-
-CSV_FIELDS = [
-    "iteration",
-    "steps",
-    "episodes",
-    "mean_return_100",
-    "success_rate_100",
-    "policy_loss",
-    "value_loss",
-    "entropy",
-    "approx_kl",
-    "clip_fraction",
-    "explained_variance",
-    "off_policy_loss",
-    "off_value_loss",
-    "off_approx_kl",
-    "off_clip_fraction",
-    "ess_frac_policy",
-    "ess_frac_value",
-    "off_epochs_run",
-    "log_std",
-    "lr",
-    "reward_scale",
-    "recompute_ms",
-    "iteration_s",
-    "steps_per_s",
-    "wall_s",
-]
 
 
 @dataclass(frozen=True)
@@ -151,7 +123,7 @@ class Trainer:
         saved = RunSpec.from_dict(st["spec"])
         if saved.env != self.spec.env:
             raise PporError(f"run in {self.out} is on env {saved.env!r}, not {self.spec.env!r}")
-        self.agent.load_state_dict(st["agent"])
+        load_agent_state(self.agent, st, self.out / self.CHECKPOINT)
         self.variant.load_state_dict(st["variant"])
         buffer_from_state(self.variant.buffer, st["buffer"])
         self.iteration = int(st["iteration"])
@@ -172,20 +144,10 @@ class Trainer:
     # -- loop -------------------------------------------------------------------------------
     def run(self, progress: ProgressFn | None = None) -> list[dict[str, float]]:
         """Iterate until ``total_steps``; write CSV, TensorBoard and checkpoints as it goes."""
-        from torch.utils.tensorboard import SummaryWriter
-
         cfg = self.cfg
-        csv_path = self.out / "progress.csv"
-        new_csv = not csv_path.exists() or self.iteration == 0
         rows: list[dict[str, float]] = []
         t_start = self._run_start = time.perf_counter()
-        with (
-            open(csv_path, "w" if new_csv else "a", newline="") as fh,
-            SummaryWriter(str(self.out / "tb")) as tb,
-        ):
-            writer = csv.DictWriter(fh, fieldnames=CSV_FIELDS, extrasaction="ignore")
-            if new_csv:
-                writer.writeheader()
+        with ProgressLog(self.out, append=self.iteration > 0) as log:
             while self.collector.total_steps < self.spec.total_steps:
                 t0 = time.perf_counter()
                 n = min(cfg.batch_size, self.spec.total_steps - self.collector.total_steps)
@@ -207,11 +169,7 @@ class Trainer:
                     "wall_s": self.wall_s(),
                     **stats,
                 }
-                writer.writerow({k: _fmt(row.get(k, float("nan"))) for k in CSV_FIELDS})
-                fh.flush()
-                for k, v in row.items():
-                    if isinstance(v, (int, float)) and math.isfinite(v) and k != "steps":
-                        tb.add_scalar(k, v, self.collector.total_steps)
+                log.write(row)
                 rows.append(row)
                 self.save()
                 if progress is not None:
@@ -224,12 +182,6 @@ class Trainer:
         """Training wall time over all sessions of this run."""
         running = 0.0 if self._run_start is None else time.perf_counter() - self._run_start
         return self.wall_offset + running
-
-
-def _fmt(v: Any) -> Any:
-    if isinstance(v, float):
-        return "" if not math.isfinite(v) else f"{v:.6g}"
-    return v
 
 
 Policy = Callable[[np.ndarray], np.ndarray]

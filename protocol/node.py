@@ -50,6 +50,13 @@ def open_transport(
         except TransportError as exc:
             if config_file and "bad zenoh config" in str(exc):
                 raise PporError(str(exc)) from None
+            if "listener" in str(exc).lower():
+                # Our own endpoint cannot be bound: waiting will not help.
+                why = "address in use" if "in use" in str(exc) else str(exc).split(" at ")[0]
+                raise PporError(
+                    f"{what}: cannot listen on {', '.join(lst or ['the config file endpoints'])}:"
+                    f" {why} (another ppor or zenoh process on that port?)"
+                ) from None
             if deadline is not None and time.monotonic() > deadline:
                 raise PporError(f"{what}: cannot reach the zenoh hub at {con}: {exc}") from None
             if first:

@@ -22,6 +22,7 @@ import functools
 import json
 import logging
 import queue
+import re
 import socket
 import threading
 from collections.abc import Callable, Sequence
@@ -211,8 +212,14 @@ def make_config(
         if connect is not None:
             cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     except zenoh.ZError as e:
-        raise TransportError(f"bad zenoh config: {e}") from e
+        where = f" in {config_file}" if config_file else ""
+        raise TransportError(f"bad zenoh config{where}: {zenoh_reason(e)}") from e
     return cfg
+
+
+def zenoh_reason(e: BaseException) -> str:
+    """zenoh's error text without the Rust source locations it appends (`at /…/x.rs:12.`)."""
+    return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(e)).strip()
 
 
 class ZenohTransport(Transport):
@@ -236,7 +243,7 @@ class ZenohTransport(Transport):
         try:
             return cls(zenoh.open(cfg))
         except zenoh.ZError as e:
-            raise TransportError(f"cannot open zenoh session: {e}") from e
+            raise TransportError(f"cannot open zenoh session: {zenoh_reason(e)}") from e
 
     def publish(self, key: str, payload: bytes, *, block: bool = False) -> None:
         self._ensure_open()

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import typer
 
+from ppor.protocol.run_folder import DEFAULT_RUN
+
 
 def status(
-    run: str = typer.Option("default", "--run", help="Run id to attach to (ppor/<run>/v1)."),
+    run: str = typer.Option(DEFAULT_RUN, "--run", help="Run id to attach to (ppor/<run>/v1)."),
     connect: list[str] = typer.Option(
         [], "--connect", help="Zenoh endpoint of the hub (default tcp/127.0.0.1:7447)."
     ),

@@ -15,6 +15,7 @@ import typer
 
 from ppor.errors import PporError
 from ppor.learner.knobs import with_knobs
+from ppor.protocol.run_folder import DEFAULT_RUN, claim_run_folder
 
 RUN_HELP = "run id: the key space ppor/<run>/v1/..."
 LISTEN_HELP = "zenoh endpoint to listen on (makes this process the hub)"
@@ -54,12 +55,14 @@ def replay(
     preset: str | None = typer.Option(None, help="hyper-parameter preset"),
     batch_size: int | None = typer.Option(None, min=1, help="on-policy batch size"),
     buffer_size: int | None = typer.Option(None, min=1, help="replay capacity (transitions)"),
-    run: str = typer.Option("default", help=RUN_HELP),
+    run: str = typer.Option(DEFAULT_RUN, help=RUN_HELP),
     run_dir: Path = typer.Option(Path("runs/service"), help="where the durable log lives"),
     listen: list[str] = typer.Option([], help=LISTEN_HELP),
     connect: list[str] = typer.Option([], help=CONNECT_HELP),
     zenoh_config: str | None = typer.Option(None, help=CONFIG_HELP),
-    no_fsync: bool = typer.Option(False, help="skip fsync before acks (tests only)"),
+    fsync: bool = typer.Option(
+        True, "--fsync/--no-fsync", help="fsync the log before every ack (--no-fsync: tests)"
+    ),
 ) -> None:
     """The replay server: durable chunk log, batches, recompute, importance resampling."""
     from ppor.learner.commands import build_config
@@ -69,8 +72,9 @@ def replay(
     _, cfg = build_config(
         env, variant, preset, dict(batch_size=batch_size, buffer_size=buffer_size)
     )
+    claim_run_folder(run_dir, run)
     _setup_logging(run_dir, "replay")
-    transport = open_transport(listen, connect, zenoh_config)
+    transport = open_transport(listen, connect, zenoh_config, what="replay server")
     server = ReplayServer(
         transport,
         run,
@@ -79,7 +83,7 @@ def replay(
             batch_size=cfg.batch_size,
             buffer_size=cfg.buffer_size,
             recompute=cfg.recompute,
-            fsync=not no_fsync,
+            fsync=fsync,
         ),
     )
     _stop_on_signals(server._stop.set)
@@ -105,7 +109,7 @@ def learner(
         None, min=0, help="iterations a batch may lag and still get the on-policy stage"
     ),
     resume: bool = typer.Option(False, help="continue from run-dir/learner.pt"),
-    run: str = typer.Option("default", help=RUN_HELP),
+    run: str = typer.Option(DEFAULT_RUN, help=RUN_HELP),
     run_dir: Path = typer.Option(Path("runs/service"), help="checkpoint folder"),
     listen: list[str] = typer.Option([], help=LISTEN_HELP),
     connect: list[str] = typer.Option([], help=CONNECT_HELP),
@@ -113,18 +117,24 @@ def learner(
     knobs: dict | None = None,
 ) -> None:
     """The learner: on-policy stage, off-policy stage from the replay server, weights out."""
+    from ppor.learner.checkpoint import load_checkpoint
     from ppor.learner.commands import build_config
     from ppor.learner.process import LearnerProcess, LearnerSpec
     from ppor.protocol.node import open_transport
 
-    _, cfg = build_config(env, variant, preset, knobs)
+    preset_name, cfg = build_config(env, variant, preset, knobs)
+    if resume and (run_dir / LearnerProcess.CHECKPOINT).exists():
+        load_checkpoint(run_dir / LearnerProcess.CHECKPOINT)  # a damaged one fails here, at once
+    claim_run_folder(run_dir, run)
     _setup_logging(run_dir, "learner")
     import torch
 
     torch.set_num_threads(1)
     obs_dim, act_dim = _env_dims(env)
-    transport = open_transport(listen, connect, zenoh_config)
-    spec = LearnerSpec(cfg, obs_dim, act_dim, steps, seed, run_dir, max_policy_lag)
+    transport = open_transport(listen, connect, zenoh_config, what="learner")
+    spec = LearnerSpec(
+        cfg, obs_dim, act_dim, steps, seed, run_dir, max_policy_lag, env=env, preset=preset_name
+    )
     proc = LearnerProcess(transport, run, spec, resume=resume)
     _stop_on_signals(proc.stop)
     worker = threading.Thread(target=proc.run_forever, name="learner", daemon=True)

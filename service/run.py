@@ -21,6 +21,7 @@ from pathlib import Path
 from ppor.errors import PporError
 from ppor.protocol import keys
 from ppor.protocol.messages import Control, Encoder
+from ppor.protocol.run_folder import claim_run_folder, stored_run_id
 from ppor.protocol.transport import Transport, ZenohTransport
 
 
@@ -41,8 +42,11 @@ class ServicePlan:
     extra_actor: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        # The run id is stored in the folder (run.json), so a moved or copied folder keeps
+        # it and its replay log; a new folder takes its name.
         if not self.run:
-            self.run = re.sub(r"[^A-Za-z0-9_.-]", "-", self.out.name)[:60] or "run"
+            stored = stored_run_id(self.out)
+            self.run = stored or re.sub(r"[^A-Za-z0-9_.-]", "-", self.out.name)[:60] or "run"
 
     @property
     def endpoint(self) -> str:
@@ -96,7 +100,7 @@ class Service:
 
     def __init__(self, plan: ServicePlan, batch_size: int, start: bool = True) -> None:
         self.plan = plan
-        plan.out.mkdir(parents=True, exist_ok=True)
+        claim_run_folder(plan.out, plan.run)
         (plan.out / "logs").mkdir(exist_ok=True)
         try:
             self.hub: Transport = ZenohTransport.open(listen=[plan.endpoint], mode="peer")
@@ -188,11 +192,12 @@ def run_service(plan: ServicePlan, batch_size: int, show_status: bool = True) ->
             live.start()
         while True:
             done = svc.exited()
-            if "learner" in done:
+            if done.get("learner") == 0:  # finished its steps
                 break
             if done:
                 role, code = next(iter(done.items()))
                 console.print(f"[red]{role} exited with code {code}; stopping the service[/]")
+                console.print(f"[red]{role}: {last_error_line(plan.out, role)}[/]")
                 break
             if live is not None:
                 live.update(render(board.snapshot()))
@@ -212,4 +217,22 @@ def run_service(plan: ServicePlan, batch_size: int, show_status: bool = True) ->
             live.stop()
         codes = svc.stop_all()
     console.print(f"exit codes: {codes}; logs in {plan.out / 'logs'}")
-    return 0 if codes.get("learner") == 0 else 1
+    failed = [r for r, c in codes.items() if c != 0]
+    for role in failed:
+        console.print(
+            f"[red]{role} failed (exit {codes[role]}): {last_error_line(plan.out, role)}[/]"
+        )
+    return 1 if failed else 0
+
+
+def last_error_line(out: Path, role: str) -> str:
+    """The line of a child's log that says why it failed: its last error, else its last line."""
+    path = out / "logs" / f"{role}.out"
+    try:
+        lines = [ln.strip() for ln in path.read_text(errors="replace").splitlines() if ln.strip()]
+    except OSError:
+        return f"(no log at {path})"
+    errors = [ln for ln in lines[-200:] if "error" in ln.lower() or "Traceback" in ln]
+    if errors and errors[-1].startswith("Traceback"):
+        return lines[-1]  # the exception line closes a traceback
+    return (errors or lines or ["(empty log)"])[-1]

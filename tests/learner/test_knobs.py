@@ -114,7 +114,7 @@ def test_state_dependent_std_has_consistent_log_probs_and_entropy() -> None:
     x = torch.from_numpy(obs)
     mu, log_std = agent.pi.dist(x)
     assert log_std.shape == (6, 3) and float(log_std.detach().std()) > 0.05
-    assert float(log_std.min()) >= -2.0
+    assert float(log_std.detach().min()) >= -2.0
     ref = torch.distributions.Normal(mu, log_std.exp())
     acts = ref.sample()
     lp = agent.pi.log_prob(x, acts)

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import csv
+import json
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -46,7 +49,7 @@ class StatsWatch:
 
 
 def learner_rows(out: Path) -> list[dict]:
-    path = out / "learner.csv"
+    path = out / "progress.csv"
     if not path.exists():
         return []
     with open(path) as fh:
@@ -78,6 +81,14 @@ def test_three_processes_learn_in_lockstep(tmp_path) -> None:
     # lockstep: every batch was acted by the final weights of the iteration before it
     assert all(int(r["policy_lag"]) == 0 for r in rows)
     assert all(0.0 < float(r["ess_frac_policy"]) <= 1.0 for r in rows)
+    # the service logs like the serial trainer: episodes and returns from the batches,
+    # wall time, config.json (env and hyper-parameters) and TensorBoard events
+    assert int(rows[-1]["episodes"]) == 19200 // 50 and float(rows[-1]["mean_return_100"]) < 0
+    assert float(rows[-1]["wall_s"]) > float(rows[0]["wall_s"]) > 0
+    saved = json.loads((p.out / "config.json").read_text())
+    assert saved["env"] == "fetchreach-dense" and saved["config"]["batch_size"] == 1600
+    assert any((p.out / "tb").iterdir())
+    assert json.loads((p.out / "run.json").read_text()) == {"run": p.run}
     agent = Agent(13, 4)
     agent.load_state_dict(load_checkpoint(p.out / "learner.pt")["agent"])
     learned = greedy_policy_return("fetchreach-dense", agent, 20, seed=321)
@@ -134,9 +145,23 @@ def test_killed_replay_server_loses_no_acknowledged_transition(tmp_path) -> None
         codes = svc.stop_all()
     assert codes["actor"] == 0 and codes["replay"] == 0
     log = ChunkLog(p.out / "replay" / "chunks.log", fsync=False)
-    import json
-
     final = json.loads((p.out / "actor-a0.json").read_text())["stats"]
     # every chunk the actor made is stored exactly once: resends were deduplicated
     assert final["unacked"] == 0
     assert log.records == final["acked"]
+
+
+def test_ppor_run_exits_nonzero_and_shows_the_failing_childs_error(tmp_path) -> None:
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "learner.pt").write_bytes(b"not a checkpoint")
+    cmd = [
+        sys.executable, "-m", "ppor.cli", "run", "--clock", "fast", "--no-status",
+        "--steps", "1000", "--out", str(out), "--port", str(free_port()),
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1, done.stderr[-2000:]
+    text = " ".join(done.stderr.split())
+    assert "learner exited with code 2" in text
+    assert "cannot read checkpoint" in text and "Traceback" not in done.stderr
+    assert json.loads((out / "run.json").read_text()) == {"run": "run"}
