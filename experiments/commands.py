@@ -1,4 +1,5 @@
-"""``ppor experiment``: run the paper's comparison and write its curves and tables."""
+"""``ppor experiment``: run the paper's comparison and write its curves and tables;
+``ppor eval``: evaluate (and film) a run's policy; ``ppor plot``: curves of any runs."""
 
 from __future__ import annotations
 
@@ -57,5 +58,46 @@ def experiment(
     print(f"curves: {out / 'curves.png'}  table: {out / 'results.md'}")
 
 
+def eval_(
+    run: Path = typer.Argument(..., help="run folder (ppor train --out, or a service run dir)"),
+    episodes: int = typer.Option(10, min=1, help="episodes to run"),
+    deterministic: bool = typer.Option(
+        False, "--deterministic", help="act with the policy's mean action"
+    ),
+    seed: int = typer.Option(0, help="seed of the first episode (then seed+1, ...)"),
+    video: Path | None = typer.Option(None, help="write the episodes to FILE.gif or FILE.mp4"),
+    width: int = typer.Option(320, min=16, help="video frame width (pixels)"),
+    height: int = typer.Option(240, min=16, help="video frame height (pixels)"),
+    max_steps: int | None = typer.Option(None, min=1, help="cut each episode after N steps"),
+    json_out: bool = typer.Option(False, "--json", help="print one JSON line instead"),
+) -> None:
+    """Run a trained policy for some episodes: mean return, success rate, optional video."""
+    from ppor.experiments.evaluate import ensure_offscreen_gl
+
+    ensure_offscreen_gl()  # before anything imports mujoco
+    import json
+
+    from ppor.experiments.evaluate import evaluate
+
+    res = evaluate(run, episodes, deterministic, seed, video, width, height, max_steps)
+    print(json.dumps(res.to_dict()) if json_out else res.summary())
+
+
+def plot(
+    runs: list[Path] = typer.Argument(..., help="run folders holding a progress.csv"),
+    out: Path = typer.Option(..., help="image file to write (.png, .pdf, .svg)"),
+    key: str = typer.Option("mean_return_100", help="progress.csv column of the first panel"),
+) -> None:
+    """Learning curves of one or more runs in one figure (success rate in a second panel)."""
+    from ppor.experiments.plots import plot_curves
+
+    keys = plot_curves(runs, out, key)
+    print(f"plot: {out} ({len(runs)} run{'s' if len(runs) != 1 else ''}: {', '.join(keys)})")
+
+
 def register(app: typer.Typer) -> None:
     app.command(help="Run the paper's comparison for several seeds: curves and tables.")(experiment)
+    app.command(
+        "eval", help="Evaluate a run's policy: mean return, success, optional video (gif/mp4)."
+    )(eval_)
+    app.command(help="Learning curves of any run folders (progress.csv) in one figure.")(plot)

@@ -147,10 +147,12 @@ def _run_with_progress(trainer, quiet: bool) -> None:
             rows = trainer.run(progress)
     if rows:
         last = rows[-1]
+        success = last["success_rate_100"]
         console.print(
             f"done: {last['steps']} steps, {last['episodes']} episodes, "
             f"mean return (last 100) {last['mean_return_100']:.3f}, "
-            f"success {last['success_rate_100']:.3f}, wall {last['wall_s']:.1f}s"
+            + (f"success {success:.3f}, " if success == success else "")
+            + f"wall {last['wall_s']:.1f}s"
         )
 
 

@@ -15,6 +15,10 @@ the state fields ``time``, ``q_actual``, ``qd_actual``, ``q_target``, ``qd_targe
 ``safety_mode``. A backend whose ``tick()`` blocks on the robot's 125 Hz stream paces itself:
 use the ``fast`` clock with it.
 
+``render_mode="rgb_array"`` (with ``width``, ``height``) makes ``render()`` return a picture
+of the arm and target (``render.py``: a separate model posed from ``q_actual``, so rendering
+never changes the physics).
+
 Gymnasium: ``gym.make("ppor.ur5.sim.reacher:ppor/UR5Reacher2D-v0")`` imports and makes it.
 """
 
@@ -70,7 +74,7 @@ def sample_target(
 class UR5Reacher2D(gym.Env):
     """SenseAct's UR5 Reacher2D; see the module docstring for its semantics."""
 
-    metadata = {"render_modes": [], "render_fps": round(1 / DT)}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": round(1 / DT)}
 
     def __init__(
         self,
@@ -81,9 +85,18 @@ class UR5Reacher2D(gym.Env):
         setup: UR5Setup = UR5_DEFAULT,
         episode_steps: int = EPISODE_STEPS,
         lookahead: bool = True,
+        render_mode: str | None = None,
+        width: int = 320,
+        height: int = 240,
     ) -> None:
         """``clock``: "fast" or "realtime"; ``arm``: a SimulatedArm-like backend;
-        ``lookahead``: the virtual-wall brake on top of SenseAct's overrides (safety.py)."""
+        ``lookahead``: the virtual-wall brake on top of SenseAct's overrides (safety.py);
+        ``render_mode``: None or "rgb_array" (``width`` x ``height`` pictures)."""
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.render_mode = render_mode
+        self._render_size = (int(width), int(height))
+        self._renderer: Any = None
         self.setup = setup
         self.arm = SimulatedArm(seed=seed) if arm is None else arm
         self._advance = getattr(self.arm, "advance", None)
@@ -101,6 +114,7 @@ class UR5Reacher2D(gym.Env):
         self._act_high = np.full(2, 1.0)
         self._seed = seed
         self._target = np.zeros(2)
+        self._target_xyz = np.zeros(3)
         self._target_y = self._target_z = 0.0
         self._prev_action = np.zeros(2)
         self._qd = np.zeros(6)
@@ -131,6 +145,7 @@ class UR5Reacher2D(gym.Env):
         self.last_reset_ticks = ticks
         _, xyz = sample_target(self.np_random, self.setup)
         self._target = xyz[EE_AXES].copy()
+        self._target_xyz = np.array(xyz, dtype=float)
         self._target_y, self._target_z = float(xyz[1]), float(xyz[2])
         self.arm.set_target(xyz)
         self.guard.reset()
@@ -167,8 +182,21 @@ class UR5Reacher2D(gym.Env):
         info = {"distance": distance, "safety_override": kind, **self._counters()}
         return obs, reward, False, truncated, info
 
+    def render(self) -> np.ndarray | None:
+        """The arm and its target as an RGB array (render_mode "rgb_array"), else None."""
+        if self.render_mode != "rgb_array":
+            return None
+        if self._renderer is None:
+            from ppor.ur5.sim.render import ArmRenderer
+
+            self._renderer = ArmRenderer(*self._render_size)
+        return self._renderer.render(self.arm.state().q_actual, self._target_xyz)
+
     def close(self) -> None:
-        """Bring the arm to rest."""
+        """Bring the arm to rest (and free the renderer)."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
         if self._motion_allowed(self.arm.state(), count=False):
             self.arm.stopj(RESET_STOP_ACCEL)
 
@@ -253,7 +281,8 @@ class UR5Reacher2D(gym.Env):
 def make_ur5_reacher(
     *, seed: int | None = None, clock: str = "fast", arm: Any = None, **options: Any
 ) -> gym.Env:
-    """The UR5-2D reacher; ``options``: setup, episode_steps, lookahead (see UR5Reacher2D)."""
+    """The UR5-2D reacher; ``options``: setup, episode_steps, lookahead, render_mode, width,
+    height (see UR5Reacher2D)."""
     return UR5Reacher2D(seed=seed, clock=clock, arm=arm, **options)
 
 
