@@ -52,11 +52,12 @@ def report(title: str, rows: list[tuple[str, str]], payload: dict, as_json: bool
         print(json.dumps(payload, sort_keys=True))
         return
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     table = Table(title=title)
     table.add_column("measure")
     table.add_column("value", justify="right")
     for k, v in rows:
-        table.add_row(k, v)
+        table.add_row(escape(k), escape(v))  # "[peers]" is text, not rich markup
     Console().print(table)

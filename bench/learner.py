@@ -15,7 +15,8 @@ import torch
 import typer
 
 from ppor.bench.common import report, synthetic_batch, time_median
-from ppor.learner.presets import PPOConfig
+from ppor.errors import PporError
+from ppor.learner.presets import PPOConfig, get_preset
 from ppor.learner.variants import Variant, off_policy_stage, on_policy_stage
 from ppor.policy.networks import Agent
 
@@ -83,6 +84,9 @@ def command(
     buffer_size: int = typer.Option(8000, min=1),
     repeats: int = typer.Option(7, min=1),
     peers: bool = typer.Option(True, help="also time SB3 when it is installed"),
+    family: str | None = typer.Option(
+        None, help="also time whole iterations of this family's presets: ur5 or fetch"
+    ),
     json_out: bool = typer.Option(False, "--json", help="one JSON line"),
 ) -> None:
     """Time one PPO-10 iteration (ours and SB3's ``PPO.train()``) and the off-policy stage."""
@@ -150,4 +154,31 @@ def command(
         steps = 2 * off_epochs * cfg.minibatches_per_off_epoch
         payload.update({"off_policy_stage_median_s": t_off, "off_policy_steps": steps})
         rows.append((f"off-policy stage ({off_epochs} ep, {steps} steps)", f"{t_off:.2f} s"))
+    if family is not None:
+        costs = iteration_costs(family, max(1, repeats // 2))
+        payload["iteration_s"] = costs
+        base = costs[f"{family}-ppo30"]
+        for name, t in costs.items():
+            rows.append((f"whole iteration, {name}", f"{t:.2f} s  ({t / base:.2f}× PPO-30)"))
+        payload["replay_over_ppo30"] = costs[f"{family}-replay"] / base
     report("learner", rows, payload, json_out)
+
+
+def iteration_costs(family: str, repeats: int) -> dict[str, float]:
+    """Median seconds of one whole iteration (normalisers, on-policy stage, buffer add and
+    recompute, off-policy stage) of PPO-30, the default replay and the paper-literal replay,
+    with a full buffer: the learner's cost per batch on a robot host."""
+    if family not in ("ur5", "fetch"):
+        raise PporError(f"unknown family {family!r} (choose ur5 or fetch)")
+    obs_dim, act_dim = (8, 2) if family == "ur5" else (13, 4)
+    rng = np.random.default_rng(1)
+    out = {}
+    for name in (f"{family}-ppo30", f"{family}-replay", f"{family}-replay-literal"):
+        cfg = get_preset(name)
+        variant = Variant(cfg.build_agent(obs_dim, act_dim), cfg, seed=0)
+        batches = [synthetic_batch(cfg.batch_size, obs_dim, act_dim, 50, rng, v) for v in range(5)]
+        for b in batches[:-1]:
+            variant.buffer.add(b)
+        variant.iterate(batches[-1])  # warm-up, and a full buffer from here on
+        out[name], _ = time_median(lambda v=variant, b=batches: v.iterate(b[0]), repeats, 0)
+    return out
