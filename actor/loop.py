@@ -234,6 +234,7 @@ class ActorLoop:
         self.cycles = 0
         self.chunks = 0
         self.episodes = 0
+        self.halts = 0  # mid-episode holds that stopped the arm (lockstep)
         self.swaps = 0
         self.overruns = 0
         self.returns: collections.deque[float] = collections.deque(maxlen=100)
@@ -334,6 +335,7 @@ class ActorLoop:
         if self._hold_reason != reason:
             self._end_hold(now)
             self._hold_reason, self._hold_started = reason, now
+            self._halt_mid_episode()
             if reason == "weights":
                 log.info("actor %s: waiting for the first weights", self.actor_id)
             elif reason == "backpressure":
@@ -348,6 +350,15 @@ class ActorLoop:
             self.slot.wait(self.cfg.hold_poll_s)
         else:
             time.sleep(self.cfg.hold_poll_s)
+
+    def _halt_mid_episode(self) -> None:
+        """A hold inside an episode (lockstep) stops the arm first, if the env can: a real
+        arm would keep moving on its last command. The episode resumes from the fresh
+        observation; the gap shows as a segment end (next_obs != obs) in the data."""
+        halt = getattr(self.env.unwrapped, "halt", None)
+        if self._obs is not None and halt is not None:
+            self._obs = halt()
+            self.halts += 1
 
     def _end_hold(self, now: int | None = None) -> None:
         if self._hold_reason is None:
@@ -494,6 +505,7 @@ class ActorLoop:
             "cycles": self.cycles,
             "steps": self.steps,
             "episodes": self.episodes,
+            "halts": self.halts,
             "chunks": self.chunks,
             "held": len(self.held),
             "overruns": self.overruns,

@@ -57,10 +57,11 @@ def open_transport(
                     f"{what}: cannot listen on {', '.join(lst or ['the config file endpoints'])}:"
                     f" {why} (another ppor or zenoh process on that port?)"
                 ) from None
+            hub = con or f"the endpoints of {config_file}"
             if deadline is not None and time.monotonic() > deadline:
-                raise PporError(f"{what}: cannot reach the zenoh hub at {con}: {exc}") from None
+                raise PporError(f"{what}: cannot reach the zenoh hub at {hub}: {exc}") from None
             if first:
-                log.info("%s: waiting for the zenoh hub at %s ...", what, con or config_file)
+                log.info("%s: waiting for the zenoh hub at %s ...", what, hub)
                 first = False
             if stop is not None:
                 if stop.wait(every_s):

@@ -8,6 +8,7 @@ claims it: the first claim writes ``run.json``, a later claim under another id i
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 from ppor.errors import PporError
@@ -31,15 +32,29 @@ def stored_run_id(folder: Path) -> str | None:
     return run
 
 
+def _create_once(folder: Path, run: str) -> None:
+    """Write run.json whole and only if absent, so that processes starting together on one
+    folder never read a half-written file, and the first claim wins."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f".{RUN_FILE}.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps({"run": run}) + "\n")
+    try:
+        os.link(tmp, folder / RUN_FILE)
+    except FileExistsError:
+        pass
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def claim_run_folder(folder: Path, run: str) -> None:
     """Mark ``folder`` as run ``run``'s; refuse it when it already belongs to another run."""
     if not ID_RE.fullmatch(run):
         raise PporError(f"bad run id {run!r}: it must match {ID_RE.pattern}")
     saved = stored_run_id(folder)
     if saved is None:
-        Path(folder).mkdir(parents=True, exist_ok=True)
-        (Path(folder) / RUN_FILE).write_text(json.dumps({"run": run}) + "\n")
-    elif saved != run:
+        _create_once(Path(folder), run)
+        saved = stored_run_id(folder)  # another process may have claimed it first
+    if saved != run:
         raise PporError(
             f"{folder} belongs to run {saved!r}, not {run!r}: pass --run {saved} to continue it"
         )

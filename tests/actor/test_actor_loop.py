@@ -212,8 +212,16 @@ def test_waits_for_first_weights_then_lockstep_waits_for_each_iteration(ur5: gym
     slot.offer(PolicyHandle(agent_for(ur5, 33), 3, 2))
     th.join(30)
     assert not th.is_alive() and loop.steps == 120
-    v = rows(out.chunks)["policy_version"]
+    r = rows(out.chunks)
+    v = r["policy_version"]
     assert v.tolist() == [0] * 40 + [2] * 40 + [3] * 40
+    # the holds at steps 40 and 80 fall inside 100-step episodes: the arm was stopped and
+    # the episode went on from a fresh observation (joint speeds 0, a gap in the data)
+    assert loop.halts == 2
+    for t in (40, 80):
+        assert not np.array_equal(r["next_obs"][t - 1], r["obs"][t])
+        assert np.abs(r["obs"][t][2:4]).max() < 0.05  # joint speeds, in units of speed_max
+        assert r["episode_id"][t] == r["episode_id"][t - 1]
     s = loop.stats()
     assert s["weights_wait_s"] >= 0.25 and s["lockstep_wait_s"] >= 0.35
     assert 0.0 < s["idle_fraction"] < 1.0

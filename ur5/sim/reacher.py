@@ -45,6 +45,8 @@ EPISODE_STEPS = 100
 SPEEDJ_ACCEL = 1.4  # the paper's Table IV
 SPEEDJ_T_MIN = 0.008
 RESET_STOP_ACCEL = 2.0
+# Ticks a halt waits for the stop: speed_max 0.3 rad/s at RESET_STOP_ACCEL takes 0.15 s.
+HALT_TICKS = 25
 RESET_STOP_WAIT = 0.5
 RESET_MOVE_T = 2.0
 RESET_MOVE_WAIT = max(1.5 * RESET_MOVE_T, 2.0)
@@ -191,6 +193,20 @@ class UR5Reacher2D(gym.Env):
 
             self._renderer = ArmRenderer(*self._render_size)
         return self._renderer.render(self.arm.state().q_actual, self._target_xyz)
+
+    def halt(self) -> np.ndarray:
+        """Stop the arm where it is, mid-episode, and observe afresh.
+
+        For an actor that must hold between steps (lockstep): a real arm would otherwise
+        keep executing its last speedj, unchecked by the safety guard, until the link's
+        timeout. The episode goes on from the returned observation.
+        """
+        if self._motion_allowed(self.arm.state(), count=False):
+            self.arm.stopj(RESET_STOP_ACCEL)
+            self._wait_ticks(HALT_TICKS)
+        self._prev_action = np.zeros(2)
+        obs, _ = self._observe(self.arm.state())
+        return obs
 
     def close(self) -> None:
         """Bring the arm to rest (and free the renderer)."""

@@ -16,12 +16,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ppor.errors import PporError
 from ppor.ur5.sim.kinematics import forward_position, forward_xyz
 from ppor.ur5.sim.setups import UR5Setup
 
 
-class SafetyFault(RuntimeError):
-    """The arm is in a safety mode the task cannot recover from (e-stop, fault, ...)."""
+class SafetyFault(PporError):
+    """The arm is in a safety mode the task cannot recover from (e-stop, fault, ...).
+
+    A PporError: it ends the actor with its one-line reason (exit 2), as a person must look
+    at the robot before anything restarts it.
+    """
 
 
 def sanitize_action(
