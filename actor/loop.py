@@ -234,7 +234,7 @@ class ActorLoop:
         self.cycles = 0
         self.chunks = 0
         self.episodes = 0
-        self.halts = 0  # mid-episode holds that stopped the arm (lockstep)
+        self.halts = 0  # holds that stopped the arm first
         self.swaps = 0
         self.overruns = 0
         self.returns: collections.deque[float] = collections.deque(maxlen=100)
@@ -335,7 +335,7 @@ class ActorLoop:
         if self._hold_reason != reason:
             self._end_hold(now)
             self._hold_reason, self._hold_started = reason, now
-            self._halt_mid_episode()
+            self._halt_arm()
             if reason == "weights":
                 log.info("actor %s: waiting for the first weights", self.actor_id)
             elif reason == "backpressure":
@@ -351,14 +351,18 @@ class ActorLoop:
         else:
             time.sleep(self.cfg.hold_poll_s)
 
-    def _halt_mid_episode(self) -> None:
-        """A hold inside an episode (lockstep) stops the arm first, if the env can: a real
-        arm would keep moving on its last command. The episode resumes from the fresh
-        observation; the gap shows as a segment end (next_obs != obs) in the data."""
+    def _halt_arm(self) -> None:
+        """Every hold stops the arm first, if the env can: a real arm would otherwise keep
+        moving on its last command until the link's timeout. Inside an episode (lockstep)
+        the episode resumes from the fresh observation; the gap shows as a segment end
+        (next_obs != obs) in the data. Before the first weights there is nothing to stop."""
         halt = getattr(self.env.unwrapped, "halt", None)
-        if self._obs is not None and halt is not None:
-            self._obs = halt()
-            self.halts += 1
+        if halt is None or self.policy is None:
+            return
+        obs = halt()
+        if self._obs is not None:
+            self._obs = obs
+        self.halts += 1
 
     def _end_hold(self, now: int | None = None) -> None:
         if self._hold_reason is None:
