@@ -54,6 +54,20 @@ class _CycleRecorder:
         self._n = 0
         self.overruns = 0
         self._last_wake: int | None = None
+        # (deadline, lateness) of the latest overruns, for stall attribution (bench.stalls)
+        self._overrun_log = np.zeros((256, 2), dtype=np.int64)
+
+    def _record_overrun(self, deadline: int, lateness: int) -> None:
+        self._overrun_log[self.overruns % len(self._overrun_log)] = (deadline, lateness)
+        self.overruns += 1
+
+    def overrun_events(self) -> list[tuple[int, int]]:
+        """The latest overruns as (deadline ns, lateness ns), oldest first."""
+        n, cap = self.overruns, len(self._overrun_log)
+        idx = range(max(0, n - cap), n)
+        return [
+            (int(self._overrun_log[i % cap, 0]), int(self._overrun_log[i % cap, 1])) for i in idx
+        ]
 
     def _record(self, wake: int, busy: int) -> None:
         if self._last_wake is not None:
@@ -147,7 +161,7 @@ class RealtimeClock(_CycleRecorder):
         busy = now - self._last_wake if self._last_wake is not None else 0
         deadline = self._deadline
         if now > deadline + self._tol_ns:
-            self.overruns += 1
+            self._record_overrun(deadline, now - deadline)
             deadline = now  # re-anchor: start this cycle late rather than bursting
         else:
             remaining = deadline - now - self._spin_ns

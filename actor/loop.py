@@ -237,6 +237,8 @@ class ActorLoop:
         self.halts = 0  # holds that stopped the arm first
         self.swaps = 0
         self.overruns = 0
+        # (start, period) ns of the latest overrun cycles, for stall attribution
+        self._overrun_log = np.zeros((256, 2), dtype=np.int64)
         self.returns: collections.deque[float] = collections.deque(maxlen=100)
         self.successes: collections.deque[float] = collections.deque(maxlen=100)
         self.return_last = float("nan")
@@ -465,7 +467,15 @@ class ActorLoop:
         if self._dt_ns:
             self.jitter_hist.add(abs(period - self._dt_ns))
             if period > self._overrun_ns:
+                self._overrun_log[self.overruns % len(self._overrun_log)] = (last, period)
                 self.overruns += 1
+
+    def overrun_events(self) -> list[tuple[int, int]]:
+        """The latest overrun cycles as (start ns, period ns), oldest first."""
+        n, cap = self.overruns, len(self._overrun_log)
+        return [
+            tuple(int(x) for x in self._overrun_log[i % cap]) for i in range(max(0, n - cap), n)
+        ]
 
     def _record_latency(self, ns: int) -> None:
         self._latency_ns[self.latencies % len(self._latency_ns)] = max(ns, 0)

@@ -465,6 +465,8 @@ class ActorProcess:
             return
         opts = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self.opts).items()}
         doc = {"actor_id": self.actor_id, "options": opts, "stats": self.values()}
+        if self.loop is not None:  # for stall attribution by `ppor bench service`
+            doc["overrun_events_ns"] = self.loop.overrun_events()
         path = self.opts.run_dir / f"actor-{self.actor_id}.json"
         path.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
 

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import json
-
 import typer
+
+from ppor.bench.common import json_line
 
 
 def bench_env(
@@ -14,24 +14,44 @@ def bench_env(
         None, "--cycles", help="Env steps to time (default 20000 fast, 1000 realtime)."
     ),
     load: bool = typer.Option(
-        False, "--load", help="Spin a busy process on another core during the run."
+        False, "--load", help="Run a real `ppor train` on the other core during the run."
     ),
     seed: int = typer.Option(0, "--seed", help="Seed of the env and the random actions."),
     rt_priority: int = typer.Option(
         10, "--rt-priority", help="SCHED_FIFO priority of the paced loop (0: off)."
     ),
+    floor_s: float = typer.Option(
+        10.0, "--floor-s", min=0.0, help="Realtime: first run the stall probe alone this long."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON line."),
 ) -> None:
-    """Time the simulated UR5 reacher: steps/s and reset cost, or realtime jitter."""
+    """Time the simulated UR5 reacher: steps/s and reset cost, or realtime jitter with every
+    overrun attributed to the host or to us (a stall probe on the other core)."""
     from ppor.bench.env import render_table, run_env_bench
+    from ppor.bench.stalls import probe_floor
 
+    floor = probe_floor(floor_s) if mode == "realtime" and floor_s > 0 else {}
     result = run_env_bench(env, mode, cycles, load=load, seed=seed, rt_priority=rt_priority)
+    result.update({f"machine_{k}": v for k, v in floor.items()})
     if as_json:
-        print(json.dumps(result))
+        print(json_line(result))
         return
     from rich.console import Console
 
     Console().print(render_table(result))
+
+
+def bench_floor(
+    seconds: float = typer.Option(60.0, "--seconds", min=0.1, help="How long to probe."),
+    rt_priority: int = typer.Option(10, "--rt-priority", min=1, help="The probe's priority."),
+    as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON line."),
+) -> None:
+    """The machine's own stalls: the stall probe alone, nothing of ppor running."""
+    from ppor.bench.common import report
+    from ppor.bench.stalls import probe_floor
+
+    result = probe_floor(seconds, rt_priority)
+    report("ppor bench floor", [(k, str(v)) for k, v in result.items()], result, as_json)
 
 
 def bench_ur5_link(
@@ -66,4 +86,5 @@ def register(bench: typer.Typer) -> None:
         service.command
     )
     bench.command("env")(bench_env)
+    bench.command("floor")(bench_floor)
     bench.command("ur5-link")(bench_ur5_link)

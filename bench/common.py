@@ -2,10 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
+import os
+import shutil
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from typing import Any
 
 import numpy as np
 
@@ -46,10 +54,60 @@ def time_median(fn: Callable[[], object], repeats: int, warmup: int = 1) -> tupl
     return statistics.median(samples), samples
 
 
+def finite_json(obj: Any) -> Any:
+    """``obj`` with every NaN or infinity replaced by None: JSON has no NaN, so a figure a
+    run could not measure is ``null``."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    if isinstance(obj, np.generic):
+        return finite_json(obj.item())
+    return obj
+
+
+def json_line(payload: dict) -> str:
+    """Exactly one line of valid JSON (``null`` for figures that are not numbers)."""
+    return json.dumps(finite_json(payload), sort_keys=True, allow_nan=False)
+
+
+@contextlib.contextmanager
+def training_load(cpu: int | None = None) -> Iterator[subprocess.Popen]:
+    """A real ``ppor train`` run (UR5-sim, replay) beside a benchmark, pinned to ``cpu``:
+    the load of a robot host that also learns. Stopped when the block ends."""
+    folder = tempfile.mkdtemp(prefix="ppor-bench-load-")
+    cmd = [
+        sys.executable, "-m", "ppor.cli", "train", "--env", "ur5-sim", "--variant", "replay",
+        "--steps", "100000000", "--out", folder, "--quiet",
+    ]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+    try:
+        if cpu is not None and hasattr(os, "sched_setaffinity"):
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(proc.pid, {cpu})
+        yield proc
+    finally:
+        proc.kill()
+        proc.wait()
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def other_cpu() -> tuple[int | None, int | None]:
+    """(this process's core, another core) when there are two, else (None, None)."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except AttributeError:
+        return None, None
+    return (cpus[0], cpus[1]) if len(cpus) >= 2 else (None, None)
+
+
 def report(title: str, rows: list[tuple[str, str]], payload: dict, as_json: bool) -> None:
     """A rich table for people, or exactly one JSON line for scripts."""
     if as_json:
-        print(json.dumps(payload, sort_keys=True))
+        print(json_line(payload))
         return
     from rich.console import Console
     from rich.markup import escape

@@ -2,49 +2,25 @@
 
 ``fast`` mode times only ``step()`` calls (resets are timed apart, since a reset is 437
 controller ticks and would otherwise hide the step rate). ``realtime`` mode runs one long
-episode on the wall-clock-paced env and reports the clock's cycle statistics; ``load`` spins
-a busy process on another core for the loaded figure.
+episode on the wall-clock-paced env and reports the clock's cycle statistics, with each
+overrun attributed to the host or to us by a stall probe on the other core
+(``bench.stalls``); ``load`` runs a real ``ppor train`` on the other core meanwhile.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import contextlib
 import os
 import time
 from typing import Any
 
 import numpy as np
 
+from ppor.bench.common import other_cpu, training_load
+from ppor.bench.stalls import StallProbe, attribution_report, probe_summary
 from ppor.errors import PporError
 
 ENVS = ("ur5-sim",)
-
-
-def _spin() -> None:
-    while True:
-        pass
-
-
-def _start_load() -> mp.Process | None:
-    """A busy child on another core; the bench itself is pinned to the first core."""
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cpus = []
-    proc = mp.get_context("spawn").Process(target=_spin, daemon=True)
-    proc.start()
-    if len(cpus) >= 2 and proc.pid is not None:
-        os.sched_setaffinity(0, {cpus[0]})
-        os.sched_setaffinity(proc.pid, {cpus[1]})
-    return proc
-
-
-def _stop_load(proc: mp.Process | None, affinity: set[int] | None) -> None:
-    if proc is not None:
-        proc.terminate()
-        proc.join(timeout=2.0)
-    if affinity:
-        os.sched_setaffinity(0, affinity)
 
 
 def bench_fast(cycles: int, seed: int) -> dict[str, Any]:
@@ -81,7 +57,9 @@ def bench_fast(cycles: int, seed: int) -> dict[str, Any]:
     }
 
 
-def bench_realtime(cycles: int, seed: int, rt_priority: int = 10) -> dict[str, Any]:
+def bench_realtime(
+    cycles: int, seed: int, rt_priority: int = 10, probe_cpu: int | None = None
+) -> dict[str, Any]:
     """Cycle period, jitter and overruns of the wall-clock-paced env over one long episode,
     paced under SCHED_FIFO at ``rt_priority`` like the actor (0: normal scheduling)."""
     from ppor.clock import clear_realtime_priority, set_realtime_priority
@@ -90,16 +68,18 @@ def bench_realtime(cycles: int, seed: int, rt_priority: int = 10) -> dict[str, A
     env = make_ur5_reacher(seed=seed, clock="realtime", episode_steps=cycles)
     actions = np.random.default_rng(seed).uniform(-1, 1, (cycles, 2)).astype(np.float32)
     env.reset()
-    scheduling = set_realtime_priority(rt_priority)
-    try:
-        env.unwrapped.clock.reset_stats()
-        env.unwrapped.clock.start()
-        for i in range(cycles):
-            env.step(actions[i])
-        stats = env.unwrapped.clock.stats()
-    finally:
-        if rt_priority > 0:
-            clear_realtime_priority()
+    clock = env.unwrapped.clock
+    with StallProbe(priority=max(1, rt_priority), cpu=probe_cpu) as probe:
+        scheduling = set_realtime_priority(rt_priority)
+        try:
+            clock.reset_stats()
+            clock.start()
+            for i in range(cycles):
+                env.step(actions[i])
+            stats = clock.stats()
+        finally:
+            if rt_priority > 0:
+                clear_realtime_priority()
     env.close()
     ms = {k: v * 1e3 for k, v in stats.as_dict().items() if k not in ("count", "overruns")}
     return {
@@ -116,6 +96,8 @@ def bench_realtime(cycles: int, seed: int, rt_priority: int = 10) -> dict[str, A
         "jitter_max_ms": ms["jitter_max"],
         "busy_p99_ms": ms["busy_p99"],
         "overruns": stats.overruns,
+        **attribution_report("overruns", clock.overrun_events(), probe),
+        **probe_summary(probe),
         "scheduling": scheduling,
     }
 
@@ -138,15 +120,19 @@ def run_env_bench(
     if n < 1:
         raise PporError("--cycles must be >= 1")
     affinity = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    proc = _start_load() if load else None
+    mine, other = other_cpu()
+    if mine is not None:
+        os.sched_setaffinity(0, {mine})  # the loop on one core; probe and load on the other
     try:
-        if mode == "fast":
-            result = bench_fast(n, seed)
-        else:
-            result = bench_realtime(n, seed, rt_priority)
+        with training_load(other) if load else contextlib.nullcontext():
+            if mode == "fast":
+                result = bench_fast(n, seed)
+            else:
+                result = bench_realtime(n, seed, rt_priority, probe_cpu=other)
     finally:
-        _stop_load(proc, affinity)
-    result["load"] = load
+        if affinity:
+            os.sched_setaffinity(0, affinity)
+    result["load"] = "ppor train on the other core" if load else "none"
     result["cpus"] = os.cpu_count()
     return result
 

@@ -2,35 +2,35 @@
 
 It measures what the asynchronous design promises: the actor's cycle keeps its period while
 the learner and the replay server work on the same two cores, new weights are acted on
-within a cycle, and the actor never idles because of learning.
+within a cycle, and the actor never idles because of learning. Each overrun of the actor is
+attributed to the host or to us by a stall probe on the other core (``bench.stalls``);
+``--load`` adds a real ``ppor train`` run there.
 """
 
 from __future__ import annotations
 
-import subprocess
-import sys
+import contextlib
+import json
+import os
 import tempfile
 import time
 from pathlib import Path
 
 import typer
 
-from ppor.bench.common import report
+from ppor.bench.common import other_cpu, report, training_load
+from ppor.bench.stalls import StallProbe, attribution_report, probe_floor, probe_summary
 from ppor.protocol import keys
 from ppor.protocol.messages import Receiver, Stats
 from ppor.protocol.transport import free_port
-
-
-def _spin() -> subprocess.Popen:
-    """A process that keeps one core busy, to measure under load."""
-    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
 
 
 def command(
     cycles: int = typer.Option(5000, min=10, help="actor control cycles to measure"),
     clock: str = typer.Option("realtime", help="realtime (dt = 40 ms) or fast"),
     variant: str = typer.Option("replay", help="learner variant"),
-    load: bool = typer.Option(False, help="also keep one core busy with a spinning process"),
+    load: bool = typer.Option(False, help="also run a real `ppor train` on the other core"),
+    floor_s: float = typer.Option(10.0, min=0.0, help="first run the stall probe alone this long"),
     out: Path | None = typer.Option(None, help="run folder (default: a temporary one)"),
     json_out: bool = typer.Option(False, "--json", help="one JSON line"),
 ) -> None:
@@ -52,22 +52,30 @@ def command(
         if got is not None:
             latest[got.msg.role] = {**got.msg.values, "weights_version": got.msg.weights_version}
 
-    spinner = _spin() if load else None
+    floor = probe_floor(floor_s) if floor_s > 0 else {}
+    mine, other = other_cpu()
     t0 = time.monotonic()
-    svc = Service(plan, cfg.batch_size)
-    sub = svc.hub.subscribe(keys.stats(plan.run), on_stats)
-    try:
-        actor = svc.procs["actor"]
-        limit = cycles * 0.04 * 3 + 600 if clock == "realtime" else 1800
-        while actor.poll() is None and time.monotonic() - t0 < limit:
-            time.sleep(0.5)
-        time.sleep(1.5)  # the actor's last Stats, and the learner's
-    finally:
-        sub.close()
-        codes = svc.stop_all()
-        if spinner is not None:
-            spinner.kill()
+    with (
+        training_load(other) if load else contextlib.nullcontext(),
+        StallProbe(priority=10, cpu=other) as probe,
+    ):
+        svc = Service(plan, cfg.batch_size)
+        sub = svc.hub.subscribe(keys.stats(plan.run), on_stats)
+        try:
+            actor = svc.procs["actor"]
+            if mine is not None:  # before it starts its threads, which inherit the core
+                with contextlib.suppress(OSError):
+                    os.sched_setaffinity(actor.pid, {mine})
+            limit = cycles * 0.04 * 3 + 600 if clock == "realtime" else 1800
+            while actor.poll() is None and time.monotonic() - t0 < limit:
+                time.sleep(0.5)
+            time.sleep(1.5)  # the actor's last Stats, and the learner's
+        finally:
+            sub.close()
+            codes = svc.stop_all()
     wall = time.monotonic() - t0
+    final = folder / "actor-a0.json"
+    events = json.loads(final.read_text()).get("overrun_events_ns", []) if final.exists() else []
     a = latest.get("actor", {})
     lrn = latest.get("learner", {})
     rep = latest.get("replay", {})
@@ -76,12 +84,15 @@ def command(
     payload = {
         "bench": "service",
         "clock": clock,
-        "load": load,
+        "load": "ppor train on the other core" if load else "none",
         "cycles": a.get("cycles"),
         "steps": a.get("steps"),
         "jitter_p99_ms": a.get("jitter_p99_ms"),
         "jitter_max_ms": a.get("jitter_max_ms"),
         "overruns": a.get("overruns"),
+        **attribution_report("overruns", [tuple(e) for e in events], probe),
+        **probe_summary(probe),
+        **{f"machine_{k}": v for k, v in floor.items()},
         "weights_latency_p50_ms": a.get("weights_latency_p50_ms"),
         "weights_latency_p99_ms": lat_p99,
         "weights_latency_p99_cycles": lat_p99 / (1e3 * dt),
@@ -99,5 +110,5 @@ def command(
         per = float(actor_wall) / float(steps)
         payload["actor_wall_per_transition_s"] = per
         payload["extrapolated_150k_wall_h"] = 150_000 * per / 3600
-    rows = [(k, str(v)) for k, v in payload.items() if k not in ("bench",)]
+    rows = [(k, str(v)) for k, v in payload.items() if k not in ("bench",) and "events" not in k]
     report("service", rows, payload, json_out)

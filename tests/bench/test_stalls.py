@@ -1,0 +1,79 @@
+"""Stall attribution (issue 10): the split of loop stalls into host and own, the real probe
+process, overrun events from the clock, and valid JSON from the benchmarks."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from ppor.bench.common import json_line
+from ppor.bench.stalls import StallProbe, attribute, attribution_report
+from ppor.clock import RealtimeClock
+
+MS = 1_000_000
+
+
+def test_a_stall_seen_by_both_is_host_and_one_seen_only_by_the_loop_is_own() -> None:
+    probe = [(1000 * MS, 80 * MS), (5000 * MS, 4 * MS)]
+    events = [
+        (1010 * MS, 70 * MS),  # inside the probe's 80 ms stall: the machine stopped both
+        (1085 * MS, 5 * MS),  # starts 5 ms after it ended: within the window, host
+        (3000 * MS, 60 * MS),  # the probe saw nothing then: ours
+        (4990 * MS, 4 * MS),  # ends 6 ms before the probe's stall: outside the window, own
+    ]
+    own, host = attribute(events, probe)
+    assert own == [events[2], events[3]]
+    assert [e for e, _ in host] == [events[0], events[1]]
+    assert host[0][1] == probe[0]
+    assert attribute(events, []) == (events, [])
+
+
+def test_the_probe_records_a_stall_of_its_own_process() -> None:
+    with StallProbe(priority=1) as probe:
+        time.sleep(0.3)
+        os.kill(probe._proc.pid, signal.SIGSTOP)  # what a descheduled VM does to it
+        t_stop = time.perf_counter_ns()
+        time.sleep(0.06)
+        os.kill(probe._proc.pid, signal.SIGCONT)
+        time.sleep(0.3)
+    big = [(s, d) for s, d in probe.stalls if d > 40 * MS]
+    assert len(big) == 1, probe.stalls
+    start, dur = big[0]
+    assert abs(start - t_stop) < 20 * MS and dur < 200 * MS
+    # a loop stall at the same moment is the host's, with the probe's evidence
+    rep = attribution_report("overruns", [(t_stop, 55 * MS)], probe)
+    assert rep["overruns_host"] == 1 and rep["overruns_own"] == 0
+    assert rep["overruns_host_evidence_ms"][0]["probe"][1] > 40
+
+
+def test_realtime_clock_logs_each_overrun_with_its_lateness() -> None:
+    clock = RealtimeClock(0.01)
+    clock.start()
+    clock.wait_next()
+    time.sleep(0.03)  # a cycle that ran 20 ms past its deadline
+    clock.wait_next()
+    clock.wait_next()
+    events = clock.overrun_events()
+    assert clock.overruns == 1 and len(events) == 1
+    assert 15 * MS < events[0][1] < 200 * MS
+
+
+def test_benchmarks_print_null_not_nan() -> None:
+    line = json_line({"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": -math.inf}})
+    assert json.loads(line) == {"a": None, "b": [1.0, None], "c": {"d": None}}
+    done = subprocess.run(
+        [sys.executable, "-m", "ppor.cli", "bench", "learner", "--repeats", "1",
+         "--off-epochs", "0", "--no-peers", "--json"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+
+    def refuse(token: str) -> None:
+        raise AssertionError(f"{token} in benchmark JSON")
+
+    json.loads(done.stdout.strip().splitlines()[-1], parse_constant=refuse)
