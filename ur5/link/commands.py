@@ -32,6 +32,9 @@ def ur5_emulator(
         [], "--fault", help="Scheduled fault KIND[:ARG]@SECONDS, e.g. stall:0.5@10 (repeatable)."
     ),
     duration: float | None = typer.Option(None, "--duration", help="Exit after this many s."),
+    rt_priority: int = typer.Option(
+        20, "--rt-priority", min=0, max=99, help="SCHED_FIFO priority of the 125 Hz stream."
+    ),
 ) -> None:
     """Serve a MuJoCo UR5 as a UR controller (realtime + dashboard ports) until Ctrl-C.
 
@@ -56,6 +59,7 @@ def ur5_emulator(
             starve_limit=starve_limit,
             limits=joint_limits,
             seed=seed,
+            rt_priority=rt_priority,
         )
         emu = UR5Emulator(config)
     except (ValueError, OSError) as exc:

@@ -80,6 +80,9 @@ class EmulatorConfig:
     seed: int | None = None
     q0: np.ndarray | None = None
     history: int = 200_000  # received commands kept for inspection
+    # SCHED_FIFO priority of the 125 Hz tick thread (0: normal scheduling). Above the
+    # actor's (10): it stands in for a controller, whose clock nothing of ours delays.
+    rt_priority: int = 20
 
 
 @dataclass(frozen=True)
@@ -113,6 +116,16 @@ def gap_stats(times: np.ndarray) -> dict[str, float]:
         "max_ms": float(gaps.max()),
         "over_16ms": int((gaps > 16.0).sum()),
     }
+
+
+def gap_events(times: np.ndarray, over_s: float = 0.016) -> list[tuple[float, float]]:
+    """(start, length) in seconds of every gap between consecutive times longer than over_s."""
+    t = np.asarray(times, dtype=float)
+    if t.size < 2:
+        return []
+    gaps = np.diff(t)
+    idx = np.flatnonzero(gaps > over_s)
+    return [(float(t[i]), float(gaps[i])) for i in idx]
 
 
 def _percentiles(values: np.ndarray) -> dict[str, float]:
@@ -330,9 +343,17 @@ class UR5Emulator:
         packets = [(seq, t) for seq, t, _ in self._packet_log if t >= start]
         sent_at = dict(packets)
         response = [c.t - sent_at[c.packet_seq] for c in cmds if c.packet_seq in sent_at]
+        cmd_times = np.array([c.t for c in cmds])
+        packet_times = np.array([t for _, t in packets])
+        intervals = np.diff(packet_times) * 1000.0
         return {
-            "gaps": gap_stats(np.array([c.t for c in cmds])),
-            "packet_gaps": gap_stats(np.array([t for _, t in packets])),
+            "gaps": gap_stats(cmd_times),
+            "gap_events_over_16ms": gap_events(cmd_times),
+            "packet_gaps": gap_stats(packet_times),
+            # the emulator's own timekeeping: a controller streams every 8 ms
+            "packet_intervals_ms": _percentiles(intervals),
+            "packets_late_over_8_8ms": int((intervals > 8.8).sum()),
+            "packet_gap_events_over_12ms": gap_events(packet_times, 0.012),
             "response_ms": _percentiles(np.array(response) * 1000.0),
             "commands": kinds,
             "ticks": self.ticks,
@@ -538,6 +559,11 @@ class UR5Emulator:
         return build_packet(self.layout.size, values)
 
     def _tick_loop(self) -> None:
+        from ppor.clock import set_realtime_priority
+
+        # Sleeping under SCHED_FIFO wakes within tens of µs; no spin, which would hold the
+        # GIL of an in-process emulator's neighbours.
+        log.info("ur5 emulator tick thread: %s", set_realtime_priority(self.config.rt_priority))
         next_at = time.monotonic()
         while not self._stop.is_set():
             next_at += TICK
