@@ -20,7 +20,9 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 bench = typer.Typer(help="Benchmarks that print timing figures.", no_args_is_help=True)
-app.add_typer(bench, name="bench", help="Benchmarks: recompute, learner, env, ur5-link, service.")
+app.add_typer(
+    bench, name="bench", help="Benchmarks: recompute, learner, ess, env, floor, ur5-link, service."
+)
 
 
 def _register_all() -> None:

@@ -118,7 +118,10 @@ def build_env(opts: ActorOptions) -> tuple[Any, Pacer, float]:
             raise PporError("--robot ur5 needs --host (the controller, or the emulator)")
         from ppor.ur5.link.env import make_ur5_link_env
 
-        env = make_ur5_link_env(opts.host, opts.port, opts.dashboard_port, seed=opts.seed)
+        link_rt = opts.rt_priority + 1 if opts.rt_priority > 0 else 0  # a tick outranks a step
+        env = make_ur5_link_env(
+            opts.host, opts.port, opts.dashboard_port, seed=opts.seed, link_priority=link_rt
+        )
         return env, EnvPaced(None), UR5_DT  # the controller's 125 Hz stream paces steps
     from ppor.envs.registry import make_env
 

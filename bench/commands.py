@@ -60,12 +60,28 @@ def bench_ur5_link(
     in_process: bool = typer.Option(
         False, "--in-process", help="Run the emulator in this process (shares the GIL)."
     ),
+    comm: str = typer.Option(
+        "process", "--comm", help="process (its own process, as the actor) or thread (in this one)."
+    ),
+    gil_load: bool = typer.Option(
+        False, "--gil-load", help="Keep this process's GIL busy: policy forward + msgpack decode."
+    ),
+    rt_priority: int = typer.Option(
+        11, "--rt-priority", help="SCHED_FIFO priority of the link process (0: off)."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON line."),
 ) -> None:
     """Run the communicator against a local emulator: command-stream gaps and stop latency."""
     from ppor.bench.ur5_link import render, run_ur5_link_bench
 
-    result = run_ur5_link_bench(ticks, firmware=firmware, in_process=in_process)
+    result = run_ur5_link_bench(
+        ticks,
+        firmware=firmware,
+        in_process=in_process,
+        comm=comm,
+        gil_load=gil_load,
+        rt_priority=rt_priority,
+    )
     render(result, as_json)
 
 

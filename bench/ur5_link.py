@@ -5,6 +5,12 @@ them (p99, max, and how many exceed 16 ms, i.e. a missed tick) over N ticks, and
 from a fault being detected to ``stopj`` leaving the socket, for a protective stop, a stale
 stream, a malformed packet and an e-stop. By default the emulator runs in its own process,
 as a controller would, so the two do not share a GIL.
+
+``comm`` picks the communicator: ``process`` (its own process, what ``ppor actor`` runs) or
+``thread`` (a thread of this process, as before). ``gil_load`` adds what shares the actor's
+GIL: a thread running a policy forward pass (the 64x64 Agent of the UR5 task) and a msgpack
+decode of its Weights message in a tight loop. The run uses the actor's switch interval
+(0.5 ms), so the thread figure is the one the actor would see.
 """
 
 from __future__ import annotations
@@ -16,16 +22,21 @@ import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Iterator
 from typing import Any
 
 from ppor.bench.common import report
 from ppor.errors import PporError
+from ppor.ur5.link.arm import Communicator
+from ppor.ur5.link.comm_process import LINK_PRIORITY, ProcessCommunicator
 from ppor.ur5.link.communicator import FaultEvent, LinkConfig, UR5Communicator
 from ppor.ur5.link.dashboard import DashboardClient
 
 FAULTS = (("pstop", "protective stop"), ("stall 0.4", "stale stream"), ("truncate", "malformed"))
+COMMS = ("process", "thread")
+ACTOR_SWITCH_INTERVAL = 0.0005  # what actor/process.py sets
 
 
 @contextlib.contextmanager
@@ -66,7 +77,54 @@ def _wave(t: float) -> list[float]:
     return [0.0, 0.2 * math.sin(w * t), -0.2 * math.sin(w * t), 0.0, 0.0, 0.0]
 
 
-def _new_fault(comm: UR5Communicator, before: int, timeout: float) -> FaultEvent | None:
+class _GilLoad:
+    """A thread that keeps this process's GIL busy the way the actor's work does."""
+
+    def __init__(self) -> None:
+        import msgpack
+        import numpy as np
+        import torch
+
+        from ppor.policy.networks import Agent
+        from ppor.policy.weights import agent_to_weights
+        from ppor.protocol.messages import Encoder
+
+        torch.set_num_threads(1)
+        self._agent = Agent(8, 2)
+        self._payload = Encoder("bench", "learner/bench").encode(agent_to_weights(self._agent, 0))
+        self._unpack = msgpack.unpackb
+        self._obs = np.zeros(8, dtype=np.float32)
+        self._rng = np.random.default_rng(0)
+        self.iterations = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gil-load", daemon=True)
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self._agent.act(self._obs, self._rng)
+            self._unpack(self._payload)
+            self.iterations += 1
+
+    def __enter__(self) -> _GilLoad:
+        self._started = time.monotonic()
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.rate = self.iterations / max(1e-9, time.monotonic() - self._started)
+
+
+def _communicator(comm: str, config: LinkConfig, rt_priority: int) -> Communicator:
+    if comm == "thread":
+        return UR5Communicator(config).start(wait=5.0)
+    if comm == "process":
+        return ProcessCommunicator(config, rt_priority=rt_priority).start(wait=5.0)
+    raise PporError(f"unknown --comm {comm!r} (choose from {', '.join(COMMS)})")
+
+
+def _new_fault(comm: Communicator, before: int, timeout: float) -> FaultEvent | None:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         faults = comm.faults()
@@ -81,61 +139,93 @@ def _ms(seconds: float | None) -> float | None:
 
 
 def run_ur5_link_bench(
-    ticks: int = 10_000, *, firmware: float = 3.5, in_process: bool = False
+    ticks: int = 10_000,
+    *,
+    firmware: float = 3.5,
+    in_process: bool = False,
+    comm: str = "process",
+    gil_load: bool = False,
+    rt_priority: int = LINK_PRIORITY,
 ) -> dict[str, Any]:
     """Run the measurement and return its figures (times in ms)."""
     if ticks < 10:
         raise PporError("--ticks must be at least 10")
+    if comm not in COMMS:
+        raise PporError(f"unknown --comm {comm!r} (choose from {', '.join(COMMS)})")
     started = time.monotonic()
-    with _emulator(firmware, in_process) as (port, dash_port):
-        config = LinkConfig(port=port, dashboard_port=dash_port, unlock_delay=0.2)
-        comm = UR5Communicator(config).start(wait=5.0)
-        control = DashboardClient("127.0.0.1", dash_port)
-        try:
-            time.sleep(0.2)
-            control.command("emulator reset-stats")
-            seq0, _, _ = comm.latest()
-            seq, t0 = seq0, time.monotonic()
-            while seq - seq0 < ticks:
-                got = comm.wait_state(seq, 1.0)
-                if got is None:
-                    break
-                if (got[0] - seq0) // 5 != (seq - seq0) // 5:  # a new action every 40 ms
-                    comm.speedj(_wave(time.monotonic() - t0))
-                seq = got[0]
-            measured = seq - seq0
-            stream: dict[str, Any] = json.loads(control.command("emulator stats"))
-            run_faults = comm.pop_faults()
-            latency: dict[str, float | None] = {}
-            controller: dict[str, float | None] = {}
-            for command, name in FAULTS:
-                comm.recover(5.0)
-                comm.speedj(_wave(0.5))
-                time.sleep(0.1)
-                before = len(comm.faults())
-                control.command(f"emulator {command}")
-                fault = _new_fault(comm, before, 2.0)
-                latency[name] = _ms(fault.stop_latency) if fault else None
-                if command == "pstop":
-                    reply = json.loads(control.command("emulator stop-response"))
-                    controller[name] = _ms(reply["stop_response_s"])
-                time.sleep(0.5)
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(ACTOR_SWITCH_INTERVAL)
+    load = _GilLoad() if gil_load else contextlib.nullcontext()
+    try:
+        with _emulator(firmware, in_process) as (port, dash_port):
+            config = LinkConfig(port=port, dashboard_port=dash_port, unlock_delay=0.2)
+            link = _communicator(comm, config, rt_priority)
+            try:
+                with load:
+                    result = _measure(link, dash_port, ticks)
+            finally:
+                link.close()
+    finally:
+        sys.setswitchinterval(switch)
+    return {
+        "comm": comm,
+        "link_scheduling": (
+            link.priority if isinstance(link, ProcessCommunicator) else "a thread of this process"
+        ),
+        "gil_load": gil_load,
+        "gil_load_per_s": round(load.rate, 1) if isinstance(load, _GilLoad) else None,
+        "emulator": "in-process" if in_process else "subprocess",
+        "firmware": firmware,
+        **result,
+        "wall_s": round(time.monotonic() - started, 1),
+    }
+
+
+def _measure(comm: Communicator, dash_port: int, ticks: int) -> dict[str, Any]:
+    """Stream ``ticks`` ticks with a new action every 40 ms, then inject the faults."""
+    control = DashboardClient("127.0.0.1", dash_port)
+    try:
+        time.sleep(0.2)
+        control.command("emulator reset-stats")
+        seq0, _, _ = comm.latest()
+        seq, t0 = seq0, time.monotonic()
+        while seq - seq0 < ticks:
+            got = comm.wait_state(seq, 1.0)
+            if got is None:
+                break
+            if (got[0] - seq0) // 5 != (seq - seq0) // 5:  # a new action every 40 ms
+                comm.speedj(_wave(time.monotonic() - t0))
+            seq = got[0]
+        measured = seq - seq0
+        stream: dict[str, Any] = json.loads(control.command("emulator stats"))
+        run_faults = comm.pop_faults()
+        latency: dict[str, float | None] = {}
+        controller: dict[str, float | None] = {}
+        for command, name in FAULTS:
             comm.recover(5.0)
+            comm.speedj(_wave(0.5))
+            time.sleep(0.1)
             before = len(comm.faults())
-            control.command("emulator estop")
+            control.command(f"emulator {command}")
             fault = _new_fault(comm, before, 2.0)
-            latency["e-stop"] = _ms(fault.stop_latency) if fault else None
-            reply = json.loads(control.command("emulator stop-response"))
-            controller["e-stop"] = _ms(reply["stop_response_s"])
-        finally:
-            control.close()
-            comm.close()
+            latency[name] = _ms(fault.stop_latency) if fault else None
+            if command == "pstop":
+                reply = json.loads(control.command("emulator stop-response"))
+                controller[name] = _ms(reply["stop_response_s"])
+            time.sleep(0.5)
+        comm.recover(5.0)
+        before = len(comm.faults())
+        control.command("emulator estop")
+        fault = _new_fault(comm, before, 2.0)
+        latency["e-stop"] = _ms(fault.stop_latency) if fault else None
+        reply = json.loads(control.command("emulator stop-response"))
+        controller["e-stop"] = _ms(reply["stop_response_s"])
+    finally:
+        control.close()
     gaps = stream["gaps"]
     values = [v for v in latency.values() if v is not None]
     return {
         "ticks": measured,
-        "firmware": firmware,
-        "emulator": "in-process" if in_process else "subprocess",
         "commands": gaps["n"] + 1,
         "gap_p50_ms": round(gaps["p50_ms"], 3),
         "gap_p99_ms": round(gaps["p99_ms"], 3),
@@ -151,13 +241,15 @@ def run_ur5_link_bench(
         "stop_latency_ms": latency,
         "stop_latency_max_ms": max(values) if len(values) == len(latency) else None,
         "controller_stop_response_ms": controller,
-        "wall_s": round(time.monotonic() - started, 1),
     }
 
 
 def render(result: dict[str, Any], as_json: bool) -> None:
     """A rich table, or one JSON line."""
+    load = "off" if not result["gil_load"] else f"on, {result['gil_load_per_s']:.0f} iterations/s"
     rows = [
+        ("communicator", f"{result['comm']} ({result['link_scheduling']})"),
+        ("GIL load in this process", load),
         ("ticks measured", str(result["ticks"])),
         ("emulator", f"{result['emulator']}, firmware {result['firmware']}"),
         ("commands received", str(result["commands"])),

@@ -3,7 +3,10 @@
 ``make_ur5_reacher(arm=...)`` accepts any backend with SimulatedArm's method names, so the
 UR5-2D reacher runs unchanged on a real robot or the emulator: ``tick()`` blocks until the
 controller's next state packet (the controller's 125 Hz clock replaces the simulated one),
-and commands go to the communicator's shared action buffer.
+and commands go to the communicator's shared action buffer. The communicator runs in its own
+process (:class:`~ppor.ur5.link.comm_process.ProcessCommunicator`, the default of
+:func:`connect_ur5`) or as a thread of this one (:class:`UR5Communicator`, ``in_process``);
+both have the same methods.
 
 Faults never raise out of ``tick()``: the communicator has already sent stopj and latched a
 halt. The caller reads them with :meth:`LinkArm.pop_faults` and aborts the episode; the next
@@ -21,14 +24,17 @@ from collections.abc import Sequence
 import numpy as np
 
 from ppor.errors import PporError
+from ppor.ur5.link.comm_process import LINK_PRIORITY, LinkState, ProcessCommunicator
 from ppor.ur5.link.communicator import FaultEvent, LinkConfig, LinkError, UR5Communicator
 from ppor.ur5.link.packets import RealtimeState
 from ppor.ur5.sim.arm import TICK, ArmState
 from ppor.ur5.sim.safety import SafetyFault
 
-__all__ = ["LinkArm", "LinkDown", "LinkFatal", "connect_ur5", "to_arm_state"]
+__all__ = ["Communicator", "LinkArm", "LinkDown", "LinkFatal", "connect_ur5", "to_arm_state"]
 
 log = logging.getLogger(__name__)
+
+Communicator = UR5Communicator | ProcessCommunicator
 
 
 class LinkDown(LinkError):
@@ -39,7 +45,7 @@ class LinkFatal(LinkError, SafetyFault):
     """A fatal fault (e-stop, fatal safety mode, too many protective stops): stop and close."""
 
 
-def to_arm_state(state: RealtimeState) -> ArmState:
+def to_arm_state(state: RealtimeState | LinkState) -> ArmState:
     """The fields of a realtime packet that SimulatedArm's ArmState carries."""
     return ArmState(
         time=state.time,
@@ -56,9 +62,9 @@ def to_arm_state(state: RealtimeState) -> ArmState:
 
 
 class LinkArm:
-    """A UR5 (real or emulated) reached through a started :class:`UR5Communicator`."""
+    """A UR5 (real or emulated) reached through a started communicator (process or thread)."""
 
-    def __init__(self, communicator: UR5Communicator, recover_timeout: float = 10.0) -> None:
+    def __init__(self, communicator: Communicator, recover_timeout: float = 10.0) -> None:
         self.communicator = communicator
         self.recover_timeout = recover_timeout
         seq, state, _ = communicator.latest()
@@ -174,16 +180,24 @@ def connect_ur5(
     *,
     firmware: float | None = None,
     wait: float = 5.0,
+    in_process: bool = False,
+    link_priority: int = LINK_PRIORITY,
     **options: float | bool,
 ) -> LinkArm:
     """Connect to a UR controller (or the emulator) and return it as a reacher backend.
 
-    ``options`` are :class:`LinkConfig` fields (speedj_timeout, stale_limit, ...). Raises
-    LinkError with a clear message when no state arrives within ``wait`` seconds.
+    The link runs in its own process at SCHED_FIFO ``link_priority`` (0: normal scheduling;
+    no real-time priority without CAP_SYS_NICE or an rtprio limit, which it logs), so that
+    nothing in this process can delay a command; ``in_process`` runs it as a thread of this
+    process instead. ``options`` are :class:`LinkConfig` fields (speedj_timeout,
+    stale_limit, ...). Raises LinkError with a clear message when no state arrives within
+    ``wait`` seconds.
     """
     config = LinkConfig(host=host, port=port, dashboard_port=dashboard_port, firmware=firmware)
     for name, value in options.items():
         if not hasattr(config, name):
             raise LinkError(f"unknown ur5 link option {name!r}")
         setattr(config, name, value)
-    return LinkArm(UR5Communicator(config).start(wait=wait))
+    if in_process:
+        return LinkArm(UR5Communicator(config).start(wait=wait))
+    return LinkArm(ProcessCommunicator(config, rt_priority=link_priority).start(wait=wait))

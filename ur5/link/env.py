@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from ppor.ur5.link.arm import LinkArm, LinkDown, connect_ur5
+from ppor.ur5.link.comm_process import LINK_PRIORITY
 
 __all__ = ["LinkFaultAbort", "make_ur5_link_env"]
 
@@ -85,20 +86,31 @@ def make_ur5_link_env(
     seed: int | None = None,
     firmware: float | None = None,
     wait: float = 5.0,
+    in_process: bool = False,
+    link_priority: int = LINK_PRIORITY,
     link_options: dict[str, Any] | None = None,
     **reacher_options: Any,
 ) -> gym.Env:
     """Connect to the controller at ``host`` and return the reacher driving it.
 
-    ``link_options`` go to :class:`~ppor.ur5.link.communicator.LinkConfig` (speedj_timeout,
-    stale_limit, ...); ``reacher_options`` to ``make_ur5_reacher`` (episode_steps, ...).
-    The link paces the env (one tick per state packet), so the reacher's clock is "fast".
-    Raises LinkError (a PporError) when the controller cannot be reached.
+    The link runs in its own process at SCHED_FIFO ``link_priority`` (``in_process``: a
+    thread of this one; see :func:`~ppor.ur5.link.arm.connect_ur5`). ``link_options`` go to
+    :class:`~ppor.ur5.link.communicator.LinkConfig` (speedj_timeout, stale_limit, ...);
+    ``reacher_options`` to ``make_ur5_reacher`` (episode_steps, ...). The link paces the env
+    (one tick per state packet), so the reacher's clock is "fast". Raises LinkError (a
+    PporError) when the controller cannot be reached.
     """
     from ppor.ur5.sim.reacher import make_ur5_reacher
 
     link = connect_ur5(
-        host, port, dashboard_port, firmware=firmware, wait=wait, **(link_options or {})
+        host,
+        port,
+        dashboard_port,
+        firmware=firmware,
+        wait=wait,
+        in_process=in_process,
+        link_priority=link_priority,
+        **(link_options or {}),
     )
     try:
         env = make_ur5_reacher(seed=seed, clock="fast", arm=link, **reacher_options)
