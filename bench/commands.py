@@ -69,11 +69,20 @@ def bench_ur5_link(
     rt_priority: int = typer.Option(
         11, "--rt-priority", help="SCHED_FIFO priority of the link process (0: off)."
     ),
+    load: bool = typer.Option(
+        False, "--load", help="Run a real `ppor train` on the other core during the run."
+    ),
+    floor_s: float = typer.Option(
+        10.0, "--floor-s", min=0.0, help="First run the stall probe alone this long."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON line."),
 ) -> None:
-    """Run the communicator against a local emulator: command-stream gaps and stop latency."""
+    """Run the communicator against a local emulator: command-stream gaps (each over 16 ms
+    attributed to us, the host or the emulator) and stop latency."""
+    from ppor.bench.stalls import probe_floor
     from ppor.bench.ur5_link import render, run_ur5_link_bench
 
+    floor = probe_floor(floor_s) if floor_s > 0 else {}
     result = run_ur5_link_bench(
         ticks,
         firmware=firmware,
@@ -81,7 +90,9 @@ def bench_ur5_link(
         comm=comm,
         gil_load=gil_load,
         rt_priority=rt_priority,
+        train_load=load,
     )
+    result.update({f"machine_{k}": v for k, v in floor.items()})
     render(result, as_json)
 
 

@@ -4,7 +4,7 @@ Measures what the issue's targets name: the gaps between commands as the emulato
 them (p99, max, and how many exceed 16 ms, i.e. a missed tick) over N ticks, and the time
 from a fault being detected to ``stopj`` leaving the socket, for a protective stop, a stale
 stream, a malformed packet and an e-stop. By default the emulator runs in its own process,
-as a controller would, so the two do not share a GIL.
+as a controller would, so the two do not share a GIL, at SCHED_FIFO where the host allows.
 
 ``comm`` picks the communicator: ``process`` (its own process, what ``ppor actor`` runs) or
 ``thread`` (a thread of this process, as before). ``gil_load`` adds what shares the actor's
@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import select
 import signal
 import subprocess
@@ -27,7 +28,8 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-from ppor.bench.common import report
+from ppor.bench.common import other_cpu, report, training_load
+from ppor.bench.stalls import StallProbe, attribute, probe_summary
 from ppor.errors import PporError
 from ppor.ur5.link.arm import Communicator
 from ppor.ur5.link.comm_process import LINK_PRIORITY, ProcessCommunicator
@@ -37,6 +39,7 @@ from ppor.ur5.link.dashboard import DashboardClient
 FAULTS = (("pstop", "protective stop"), ("stall 0.4", "stale stream"), ("truncate", "malformed"))
 COMMS = ("process", "thread")
 ACTOR_SWITCH_INTERVAL = 0.0005  # what actor/process.py sets
+EMULATOR_PRIORITY = 20  # above the link process (11) and the actor's loop (10)
 
 
 @contextlib.contextmanager
@@ -54,6 +57,7 @@ def _emulator(firmware: float, in_process: bool) -> Iterator[tuple[int, int]]:
     cmd = [sys.executable, "-m", "ppor.ur5.link.commands", "ur5-emulator"]
     cmd += ["--port", "0", "--dashboard-port", "0", "--firmware", str(firmware)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    _as_controller(proc.pid)
     try:
         assert proc.stdout is not None
         ready, _, _ = select.select([proc.stdout], [], [], 20.0)
@@ -69,6 +73,14 @@ def _emulator(firmware: float, in_process: bool) -> Iterator[tuple[int, int]]:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
+
+
+def _as_controller(pid: int) -> None:
+    """SCHED_FIFO for the emulator, where allowed: a controller has a machine to itself, and
+    the emulator's clock and receive times are the measurement. Set before it starts its
+    threads (it is still importing), so they all inherit it."""
+    with contextlib.suppress(AttributeError, PermissionError, OSError):
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(EMULATOR_PRIORITY))
 
 
 def _wave(t: float) -> list[float]:
@@ -134,6 +146,44 @@ def _new_fault(comm: Communicator, before: int, timeout: float) -> FaultEvent | 
     return None
 
 
+def _link_gaps(stream: dict[str, Any]) -> int:
+    """Command gaps over 16 ms that no late packet (a packet gap over 12 ms) overlaps: the
+    communicator's own, not the emulator's."""
+    late = stream.get("packet_gap_events_over_12ms", [])
+    return sum(
+        not any(p < start + length and start < p + p_len for p, p_len in late)
+        for start, length in stream.get("gap_events_over_16ms", [])
+    )
+
+
+def gap_attribution(stream: dict[str, Any], probe: StallProbe) -> dict[str, Any]:
+    """Every command gap over 16 ms, by cause: the host (the stall probe was late too), the
+    emulator (a late state packet overlaps it), or our own (the rest)."""
+    late = stream.get("packet_gap_events_over_12ms", [])
+    events = [(round(s * 1e9), round(d * 1e9)) for s, d in stream.get("gap_events_over_16ms", [])]
+    rest, host = attribute(events, probe.stalls)
+    emulator = [
+        e for e in rest if any(p * 1e9 < e[0] + e[1] and e[0] < (p + q) * 1e9 for p, q in late)
+    ]
+    own = [e for e in rest if e not in emulator]
+    t0 = probe.started_ns
+    return {
+        "gaps_over_16ms_own": len(own),
+        "gaps_over_16ms_host": len(host),
+        "gaps_over_16ms_emulator": len(emulator),
+        "gaps_over_16ms_own_events_ms": [_ms_pair(e, t0) for e in own],
+        "gaps_over_16ms_host_evidence_ms": [
+            {"gap": _ms_pair(e, t0), "probe": _ms_pair(q, t0)} for e, q in host
+        ],
+        "emulator_packets_late_over_8_8ms": stream.get("packets_late_over_8_8ms"),
+        "emulator_packet_interval_p99_ms": stream.get("packet_intervals_ms", {}).get("p99"),
+    }
+
+
+def _ms_pair(e: tuple[int, int], t0: int) -> list[float]:
+    return [round((e[0] - t0) / 1e6, 3), round(e[1] / 1e6, 3)]
+
+
 def _ms(seconds: float | None) -> float | None:
     return None if seconds is None else round(1000.0 * seconds, 3)
 
@@ -146,8 +196,10 @@ def run_ur5_link_bench(
     comm: str = "process",
     gil_load: bool = False,
     rt_priority: int = LINK_PRIORITY,
+    train_load: bool = False,
 ) -> dict[str, Any]:
-    """Run the measurement and return its figures (times in ms)."""
+    """Run the measurement and return its figures (times in ms); ``train_load`` runs a real
+    ``ppor train`` on the other core meanwhile."""
     if ticks < 10:
         raise PporError("--ticks must be at least 10")
     if comm not in COMMS:
@@ -156,8 +208,16 @@ def run_ur5_link_bench(
     switch = sys.getswitchinterval()
     sys.setswitchinterval(ACTOR_SWITCH_INTERVAL)
     load = _GilLoad() if gil_load else contextlib.nullcontext()
+    affinity = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    mine, other = other_cpu()
+    if mine is not None:  # bench, link and emulator on one core; probe and load on the other
+        os.sched_setaffinity(0, {mine})
     try:
-        with _emulator(firmware, in_process) as (port, dash_port):
+        with (
+            training_load(other) if train_load else contextlib.nullcontext(),
+            StallProbe(priority=max(1, rt_priority), cpu=other) as probe,
+            _emulator(firmware, in_process) as (port, dash_port),
+        ):
             config = LinkConfig(port=port, dashboard_port=dash_port, unlock_delay=0.2)
             link = _communicator(comm, config, rt_priority)
             try:
@@ -167,12 +227,18 @@ def run_ur5_link_bench(
                 link.close()
     finally:
         sys.setswitchinterval(switch)
+        if affinity:
+            os.sched_setaffinity(0, affinity)
+    stream = result.pop("_stream")
+    result.update(gap_attribution(stream, probe))
+    result.update(probe_summary(probe))
     return {
         "comm": comm,
         "link_scheduling": (
             link.priority if isinstance(link, ProcessCommunicator) else "a thread of this process"
         ),
         "gil_load": gil_load,
+        "load": "ppor train on the other core" if train_load else "none",
         "gil_load_per_s": round(load.rate, 1) if isinstance(load, _GilLoad) else None,
         "emulator": "in-process" if in_process else "subprocess",
         "firmware": firmware,
@@ -231,6 +297,7 @@ def _measure(comm: Communicator, dash_port: int, ticks: int) -> dict[str, Any]:
         "gap_p99_ms": round(gaps["p99_ms"], 3),
         "gap_max_ms": round(gaps["max_ms"], 3),
         "gaps_over_16ms": gaps["over_16ms"],
+        "gaps_over_16ms_packets_on_time": _link_gaps(stream),
         "packet_gap_p99_ms": round(stream["packet_gaps"]["p99_ms"], 3),
         "packet_gap_max_ms": round(stream["packet_gaps"]["max_ms"], 3),
         "packet_gaps_over_16ms": stream["packet_gaps"]["over_16ms"],
@@ -241,6 +308,7 @@ def _measure(comm: Communicator, dash_port: int, ticks: int) -> dict[str, Any]:
         "stop_latency_ms": latency,
         "stop_latency_max_ms": max(values) if len(values) == len(latency) else None,
         "controller_stop_response_ms": controller,
+        "_stream": stream,
     }
 
 
@@ -255,6 +323,12 @@ def render(result: dict[str, Any], as_json: bool) -> None:
         ("commands received", str(result["commands"])),
         ("command gap p50 / p99 / max", _gap_row(result)),
         ("gaps > 16 ms", str(result["gaps_over_16ms"])),
+        ("  of them with the packets on time", str(result["gaps_over_16ms_packets_on_time"])),
+        ("  own / host / emulator", _causes(result)),
+        (
+            "stall probe: stalls / max",
+            f"{result['probe_stalls']} / {result['probe_stall_max_ms']} ms",
+        ),
         ("state packet gap p99 / max (emulator clock)", _pair(result, "packet_gap")),
         ("state packets late > 16 ms", str(result["packet_gaps_over_16ms"])),
         ("packet sent -> command received p99 / max", _pair(result, "response")),
@@ -266,6 +340,10 @@ def render(result: dict[str, Any], as_json: bool) -> None:
         rows.append((f"fault packet -> stopj received: {name}", _fmt_ms(value)))
     rows.append(("wall", f"{result['wall_s']} s"))
     report("ppor bench ur5-link", rows, result, as_json)
+
+
+def _causes(result: dict[str, Any]) -> str:
+    return " / ".join(str(result[f"gaps_over_16ms_{k}"]) for k in ("own", "host", "emulator"))
 
 
 def _gap_row(result: dict[str, Any]) -> str:

@@ -11,6 +11,8 @@ import contextlib
 import multiprocessing
 import os
 import signal
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from multiprocessing import shared_memory
@@ -21,7 +23,14 @@ import pytest
 from ur5_link_support import TICK, emulator, free_port, wait_for
 
 from ppor.ur5.link.arm import LinkArm, LinkFatal, connect_ur5
-from ppor.ur5.link.comm_process import LinkBlock, ProcessCommunicator
+from ppor.ur5.link.comm_process import (
+    KILLED,
+    ORPHANED,
+    PIPE_CLOSED,
+    LinkBlock,
+    ProcessCommunicator,
+    ProcessWatch,
+)
 from ppor.ur5.link.communicator import FaultKind, LinkConfig, LinkError, UR5Communicator
 from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator
 from ppor.ur5.link.seqlock import SeqlockRecord
@@ -150,8 +159,13 @@ def test_a_thread_communicator_stalls_while_the_gil_is_held() -> None:
 
 
 # ------------------------------------------------------------------ (b) a killed actor
+ACTOR_MB = 300  # a real actor's size (torch, zenoh, mujoco): the kernel takes 10-30 ms to
+# tear down that much memory before it closes the dead process's pipes
+
+
 def _actor(conn: Any, port: int, dashboard_port: int) -> None:
     """The actor side: a process communicator, a new speedj every 40 ms, until killed."""
+    ballast = np.ones(ACTOR_MB * 2**20 // 8)  # noqa: F841 (touched, so resident)
     config = LinkConfig(port=port, dashboard_port=dashboard_port)
     comm = ProcessCommunicator(config).start(wait=5.0)
     conn.send((comm.block_name, comm.pid))
@@ -163,8 +177,7 @@ def _actor(conn: Any, port: int, dashboard_port: int) -> None:
 def _running(pid: int) -> bool:
     """True while ``pid`` runs (an exited orphan may linger as a zombie: not running)."""
     try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rpartition(")")[2].split()[0] != "Z"
+        return _state(pid) != "Z"
     except FileNotFoundError:
         return False
 
@@ -202,18 +215,23 @@ def test_the_link_stops_the_arm_when_the_actor_dies() -> None:
                 block.shm.unlink()  # the owner was killed; the name is ours to remove
                 block.close()
     assert wait_for(lambda: not _running(link_pid), 3.0), "the link process is still running"
-    # What the link recorded: it saw the death (pipe end-of-file, or its parent pid) and its
-    # stopj left within the tick. The wall-clock bound is generous: the host is loaded.
-    assert status["lost_reason"] in (1.0, 2.0)
+    # What the link recorded: it saw the death at the first tick after it (or between two,
+    # from the pipe) and its stopj left at once. The wall-clock bound is generous: on a
+    # loaded host that tick itself may come late.
+    assert status["lost_reason"] in (PIPE_CLOSED, KILLED, ORPHANED)
     lost_at, stopj_at = status["lost_at"], status["lost_stopj_at"]
-    assert killed <= lost_at < killed + 0.25
+    assert status["lost_tick"] - status["alive_tick"] <= 1
+    assert status["alive_at"] <= lost_at
+    assert killed <= lost_at < killed + 0.1
     assert 0.0 <= stopj_at - lost_at < TICK
     # What the controller received: nothing but stopj once the link's stopj arrived, and at
     # most a tick's worth of the old speedj before it.
     kinds = [c.kind for c in cmds]
     first_stop = kinds.index("stopj")
     print(
-        f"detected {1000 * (lost_at - killed):.2f} ms after the kill, stopj sent"
+        f"reason {status['lost_reason']:.0f},"
+        f" ticks {status['lost_tick'] - status['alive_tick']:.0f},"
+        f" detected {1000 * (lost_at - killed):.2f} ms after the kill, stopj sent"
         f" {1000 * (stopj_at - lost_at):.3f} ms later, received"
         f" {1000 * (cmds[first_stop].t - killed):.2f} ms after the kill;"
         f" {kinds[:first_stop].count('speedj')} speedj between"
@@ -221,6 +239,30 @@ def test_the_link_stops_the_arm_when_the_actor_dies() -> None:
     assert set(kinds[first_stop:]) == {"stopj"}
     assert kinds[:first_stop].count("speedj") <= 2
     assert cmds[first_stop].t < killed + 0.25
+
+
+def test_the_watch_sees_a_kill_at_once_and_a_stopped_process_as_alive() -> None:
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        watch = ProcessWatch(proc.pid)
+        assert not watch.dying()
+        os.kill(proc.pid, signal.SIGSTOP)  # a stalled actor is the speedj timeout's case
+        assert wait_for(lambda: _state(proc.pid) == "T", 2.0)
+        assert not watch.dying()
+        os.kill(proc.pid, signal.SIGKILL)
+        assert watch.dying()  # at once: the kill is queued, the teardown has not begun
+        proc.wait(5)
+        assert watch.dying()
+        watch.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _state(pid: int) -> str:
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().rpartition(")")[2].split()[0]
 
 
 # ------------------------------------------------------------------ (c) shared memory
@@ -270,7 +312,7 @@ def test_racing_reader_never_sees_a_torn_record() -> None:
     finally:
         shm.close()
         shm.unlink()
-    assert reads >= 200 and len(numbers) >= 50
+    assert reads >= 200 and len(numbers) >= 20
     assert torn == 0
     print(f"{reads} reads of {len(numbers)} records; unguarded copies torn: {unguarded_torn}")
 

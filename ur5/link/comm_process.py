@@ -25,10 +25,13 @@ over a pipe and are answered by a thread of the link process. Speedj, stopj and 
 one order number, so the newest command wins whichever way it travelled.
 
 The link keeps every safety of the thread version and adds one: when the actor process
-dies, the link notices (its request pipe reaches end-of-file at once; its parent pid is
-also checked on every packet), sends stopj within that tick, goes on answering stopj until
-the arm is at rest (at most ``LOST_SETTLE_S``), and closes. An actor that is alive but
-stalled is the speedj timeout's case: stopj, and the link stays up for when it resumes.
+dies, the link notices at the first packet after the death (on every packet it reads the
+actor's ``/proc/<pid>/stat``: a queued SIGKILL or an exit in progress shows there at once,
+while the request pipe reaches end-of-file only after the kernel has freed the dead
+process's memory; the pipe and the parent pid are watched too), sends stopj at once, from
+then on sends nothing but stopj until the arm is at rest (at most ``LOST_SETTLE_S``), and
+closes. An actor that is alive but stalled (blocked, stopped, swapping) is the speedj
+timeout's case: stopj, and the link stays up for when it resumes.
 Seen from the actor, a link process that exited is a fatal fault (nothing would drive the
 arm any more): ``fatal`` names it, and :class:`~ppor.ur5.link.arm.LinkArm` raises LinkFatal.
 """
@@ -63,7 +66,17 @@ from ppor.ur5.link.faults import FaultEvent, FaultKind, LinkConfig, LinkError, L
 from ppor.ur5.link.seqlock import SeqlockRecord
 from ppor.ur5.link.urscript import URScriptError, format_movej, format_speedj, format_stopj
 
-__all__ = ["LINK_PRIORITY", "LOST_SETTLE_S", "LinkBlock", "LinkState", "ProcessCommunicator"]
+__all__ = [
+    "KILLED",
+    "LINK_PRIORITY",
+    "LOST_SETTLE_S",
+    "ORPHANED",
+    "PIPE_CLOSED",
+    "LinkBlock",
+    "ProcessWatch",
+    "LinkState",
+    "ProcessCommunicator",
+]
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +86,12 @@ SPAWN_S = 20.0  # time allowed for the interpreter to start, on top of the wait 
 CALL_S = 5.0  # answer time allowed for a request (recover and unlock get their own)
 STATUS_PERIOD_S = 0.02  # the link's main thread refreshes the status this often
 SPEEDJ, STOPJ = 1.0, 2.0
-LOST_REASONS = {1: "its request pipe closed", 2: "the link's parent pid changed"}
+PIPE_CLOSED, KILLED, ORPHANED = 1, 2, 3
+LOST_REASONS = {
+    PIPE_CLOSED: "its request pipe closed",
+    KILLED: "it is being killed or is exiting",
+    ORPHANED: "the link's parent pid changed",
+}
 
 
 class _Layout:
@@ -114,7 +132,9 @@ _COUNTERS = ("connects", "packets", "speedj_sent", "stopj_sent", "movej_sent", "
 STATUS = _Layout(
     *((name, 1) for name in ("faults", "halted", "fatal", "connected", "stale", "in_pstop")),
     *((name, 1) for name in (*_COUNTERS, "unlocks", "packet_size")),
-    *((name, 1) for name in ("alive_at", "lost_at", "lost_stopj_at", "lost_reason", "closed")),
+    *((name, 1) for name in ("alive_at", "alive_tick", "lost_at", "lost_tick", "lost_stopj_at")),
+    ("lost_reason", 1),
+    ("closed", 1),
 )
 
 
@@ -228,6 +248,50 @@ class _Stop:
         return self.event.wait(timeout)
 
 
+class ProcessWatch:
+    """Is a process dying? Its ``/proc/<pid>/stat`` says so the moment a SIGKILL is queued
+    or it starts to exit. A pipe from it says so only once the kernel has torn down its
+    memory and closed its files: 12-30 ms later for a 250 MB actor (torch), more than a
+    tick. One ``pread`` of a file kept open, about 6 us. A stopped process is not dying."""
+
+    _PF_EXITING = 0x4
+    _SIGKILL = 1 << (signal.SIGKILL - 1)
+
+    def __init__(self, pid: int) -> None:
+        self.pid = pid
+        try:
+            self._fd: int | None = os.open(f"/proc/{pid}/stat", os.O_RDONLY)
+        except OSError:  # no procfs: the pipe and the parent pid still tell, later
+            self._fd = None
+
+    def dying(self) -> bool:
+        if self._fd is None:
+            return False
+        try:
+            fields = os.pread(self._fd, 1024, 0).rpartition(b")")[2].split()
+        except OSError:  # reaped already
+            return True
+        if len(fields) < 29:
+            return True
+        state, flags, pending = fields[0], int(fields[6]), int(fields[28])
+        return state in (b"Z", b"X") or bool(flags & self._PF_EXITING or pending & self._SIGKILL)
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+class _ParentWatch(ProcessWatch):
+    """The actor is the link's parent: it is gone once it dies or once it is not our parent."""
+
+    def reason(self) -> int:
+        """0 while the actor lives, else why not (KILLED or ORPHANED)."""
+        if os.getppid() != self.pid:
+            return ORPHANED
+        return KILLED if self.dying() else 0
+
+
 class _ChildCommunicator(UR5Communicator):
     """The thread communicator, fed from and publishing to the shared block.
 
@@ -242,7 +306,8 @@ class _ChildCommunicator(UR5Communicator):
         self._send_lock = threading.RLock()  # held across "is the actor gone?" and the send
         self._block = block
         self._bell = bell
-        self._parent_pid = parent_pid if os.getppid() == parent_pid else None
+        # Spawned by the actor, so it is our parent; if not, only the pipe can tell.
+        self.watch = _ParentWatch(parent_pid) if os.getppid() == parent_pid else None
         self._stop = stop
         self._status_lock = threading.Lock()
         self._order_lock = threading.Lock()
@@ -250,16 +315,20 @@ class _ChildCommunicator(UR5Communicator):
         self._motion_seen = 0
         self._state_values = np.zeros(STATE.n)
         self._status_values = np.zeros(STATUS.n)
-        self._alive_at = time.monotonic()
-        self._lost: tuple[int, float, float | None] | None = None
+        self._ticks = 0  # packets (or bursts of them) answered
+        self._alive: tuple[float, int] = (time.monotonic(), 0)  # last seen alive: when, tick
+        self._lost: tuple[int, float, int, float | None] | None = None
         self.closed = False
 
     # ---- hooks into UR5Communicator
     def _tick_line(self, now: float) -> tuple[str, str] | None:
-        if self._parent_pid is not None and os.getppid() != self._parent_pid:
-            self.actor_lost(2, now)
-        elif self._lost is None:
-            self._alive_at = now
+        self._ticks += 1
+        if self.watch is not None and self._lost is None:
+            why = self.watch.reason()
+            if why:
+                self.actor_lost(why, now)
+            else:
+                self._alive = (now, self._ticks)
         self.publish_status()
         self._publish_state()
         self._take_motion()
@@ -310,10 +379,11 @@ class _ChildCommunicator(UR5Communicator):
             for name in (*_COUNTERS, "unlocks"):
                 v[at[name]] = getattr(stats, name)
             v[at["packet_size"]] = stats.packet_size or 0
-            v[at["alive_at"]] = self._alive_at
+            v[at["alive_at"]], v[at["alive_tick"]] = self._alive
             if self._lost is not None:
-                reason, lost_at, stop_at = self._lost
+                reason, lost_at, lost_tick, stop_at = self._lost
                 v[at["lost_reason"]], v[at["lost_at"]] = reason, lost_at
+                v[at["lost_tick"]] = lost_tick
                 v[at["lost_stopj_at"]] = -1.0 if stop_at is None else stop_at
             v[at["closed"]] = self.closed
             self._block.status.write(v)
@@ -364,9 +434,9 @@ class _ChildCommunicator(UR5Communicator):
         with self._send_lock:
             if self._lost is not None:
                 return
-            self._lost = (reason, now, None)
+            self._lost = (reason, now, self._ticks, None)
             sent = super()._send_line(stop, "stopj")
-            self._lost = (reason, now, sent)
+            self._lost = (reason, now, self._ticks, sent)
         with self._lock:
             self._halt = f"the actor process is gone ({LOST_REASONS[reason]})"
             self._cmd = _Command("stopj", stop, now)
@@ -411,7 +481,7 @@ def _serve_requests(comm: _ChildCommunicator, conn: Connection, stop: _Stop) -> 
         try:
             rid, op, args = conn.recv()
         except (EOFError, OSError):
-            comm.actor_lost(1, time.monotonic())
+            comm.actor_lost(PIPE_CLOSED, time.monotonic())
             return
         if op == "close":
             stop.set("close", rid)
@@ -426,7 +496,7 @@ def _serve_requests(comm: _ChildCommunicator, conn: Connection, stop: _Stop) -> 
             except (TypeError, AttributeError, ValueError):  # an exception that will not pickle
                 conn.send((rid, False, LinkError(str(reply[2]))))
         except OSError:
-            comm.actor_lost(1, time.monotonic())
+            comm.actor_lost(PIPE_CLOSED, time.monotonic())
             return
 
 
@@ -467,6 +537,9 @@ def _link_main(
         stop.signalled = True
 
     signal.signal(signal.SIGTERM, on_term)
+    # First, so that every thread inherits it: a thread of lower priority holding the GIL
+    # would hold up the tick thread whenever the scheduler preempts it.
+    said = _realtime(priority)
     records: queue.SimpleQueue[logging.LogRecord | None] = queue.SimpleQueue()
     root = logging.getLogger()
     root.handlers[:] = [logging.handlers.QueueHandler(records)]
@@ -475,7 +548,6 @@ def _link_main(
     shipper.daemon = True
     shipper.start()
     sys.setswitchinterval(0.0005)
-    said = _realtime(priority)  # before any thread starts: they all inherit it
     block = LinkBlock.attach(block_name)
     os.set_blocking(bell.fileno(), False)
     comm = _ChildCommunicator(config, block, bell.fileno(), parent_pid, stop)
@@ -484,14 +556,19 @@ def _link_main(
     except LinkError as exc:
         conn.send(("failed", str(exc), comm.faults()))
         return
+    if wait is not None:  # the first state is in; ready once the actor can read it too
+        deadline = time.monotonic() + wait
+        while block.state.newest == 0 and time.monotonic() < deadline:
+            time.sleep(0.001)
     comm.publish_status()
     conn.send(("ready", os.getpid(), said))
     threading.Thread(
         target=_serve_requests, args=(comm, conn, stop), name="ur5-link-requests", daemon=True
     ).start()
     while not stop.wait(STATUS_PERIOD_S):
-        if comm._parent_pid is not None and os.getppid() != comm._parent_pid:
-            comm.actor_lost(2, time.monotonic())
+        why = comm.watch.reason() if comm.watch is not None else 0
+        if why:
+            comm.actor_lost(why, time.monotonic())
         comm.publish_status()
     if stop.reason == "lost":
         comm.settle(LOST_SETTLE_S)
@@ -542,7 +619,9 @@ class ProcessCommunicator:
     """:class:`UR5Communicator`'s interface, served by a link process; see the module
     docstring. States are :class:`LinkState` (the fields LinkArm and the reacher read)."""
 
-    def __init__(self, config: LinkConfig | None = None, *, rt_priority: int = LINK_PRIORITY):
+    def __init__(
+        self, config: LinkConfig | None = None, *, rt_priority: int = LINK_PRIORITY
+    ) -> None:
         self.config = config or LinkConfig()
         self.rt_priority = rt_priority
         self.pid: int | None = None
@@ -559,10 +638,9 @@ class ProcessCommunicator:
         self._rid = 0
         self._order = 0
         self._motion_values = np.zeros(MOTION.n)
-        self._state_number = 0
-        self._state_cache: tuple[int, LinkState | None, float] = (0, None, 0.0)
-        self._status_number = 0
-        self._status_values = np.zeros(STATUS.n)
+        # (record number, what it holds), replaced whole so that threads may share them
+        self._state_record: tuple[int, tuple[int, LinkState | None, float]] = (0, (0, None, 0.0))
+        self._status_record: tuple[int, NDArray[np.float64]] = (0, np.zeros(STATUS.n))
         self._faults: list[FaultEvent] = []
         self._child_faults = 0
         self._fault_cursor = 0
@@ -588,8 +666,13 @@ class ProcessCommunicator:
             name="ur5-link",
             daemon=True,  # terminated (SIGTERM: stopj, close) if this process exits unclosed
         )
-        with _bare_main():
-            self._proc.start()
+        try:
+            with _bare_main():
+                self._proc.start()
+        except OSError as exc:
+            self._proc = None
+            self._shutdown()
+            raise LinkError(f"cannot start the ur5 link process: {exc}") from exc
         for end in (child_conn, bell, logs):  # now end-of-file means the other side is gone
             end.close()
         forward = threading.Thread(
@@ -660,15 +743,15 @@ class ProcessCommunicator:
     # ------------------------------------------------------------------ state
     def latest(self) -> tuple[int, LinkState | None, float]:
         """(packet count, newest state, its arrival time in monotonic s)."""
-        block = self._block
-        if block is not None and block.state.newest != self._state_number:
+        block, cached = self._block, self._state_record
+        if block is not None and block.state.newest != cached[0]:
             got = block.state.read()
             if got is not None:
                 number, v = got
                 at = STATE.at
-                self._state_cache = (int(v[at["seq"]]), _to_state(v), float(v[at["at"]]))
-                self._state_number = number
-        return self._state_cache
+                cached = (number, (int(v[at["seq"]]), _to_state(v), float(v[at["at"]])))
+                self._state_record = cached
+        return cached[1]
 
     def state(self) -> LinkState | None:
         return self.latest()[1]
@@ -689,14 +772,16 @@ class ProcessCommunicator:
             if ready:
                 with contextlib.suppress(BlockingIOError, OSError):
                     os.read(bell.fileno(), 65536)
+            elif self._exited() is not None:
+                return None  # no state will ever come
 
     def _status(self) -> NDArray[np.float64]:
-        block = self._block
-        if block is not None and block.status.newest != self._status_number:
+        block, cached = self._block, self._status_record
+        if block is not None and block.status.newest != cached[0]:
             got = block.status.read()
             if got is not None:
-                self._status_number, self._status_values = got
-        return self._status_values
+                self._status_record = cached = got
+        return cached[1]
 
     # ------------------------------------------------------------------ commands
     def speedj(self, qd: Sequence[float], a: float = 1.4, t_min: float = 0.008) -> bool:
