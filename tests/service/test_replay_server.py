@@ -182,6 +182,8 @@ def test_server_recomputes_with_the_learners_settings_and_reward_scale(tmp_path,
     # settings that cannot be right are refused and counted, and the snapshot stays
     bad = dict(recompute='{"gamma": 3}', reward_scale=0.05)
     t.publish(keys.weights(RUN), enc.encode(agent_to_weights(agent, 2, **bad)))
+    # one at a time: the server keeps only the newest weights waiting for its recompute
+    wait_for(lambda: server.counters["weights_refused"] == 1)
     t.publish(keys.weights(RUN), enc.encode(agent_to_weights(agent, 3, reward_scale=-1.0)))
     wait_for(lambda: server.counters["weights_refused"] == 2)
     assert server.snapshot.version == 1
