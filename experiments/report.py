@@ -139,15 +139,9 @@ def markdown(table: dict, at: list[int]) -> str:
         head.append(f"steps to success {SUCCESS}")
     lines = ["| variant | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]
     for v, e in entries.items():
-        cells = [
-            f"{e['at'][str(s)]['return_mean']:.2f} ± {e['at'][str(s)]['return_std']:.2f}"
-            for s in at
-        ]
+        cells = [_cell(e["at"][str(s)], "return") for s in at]
         if has_success:
-            cells += [
-                f"{e['at'][str(s)]['success_mean']:.2f} ± {e['at'][str(s)]['success_std']:.2f}"
-                for s in at
-            ]
+            cells += [_cell(e["at"][str(s)], "success") for s in at]
         cells.append(_reach_cell(e.get("steps_to_threshold")))
         cs = e.get("curve_steps_to_threshold", float("nan"))
         cells.append(f"{cs / 1000:.0f}k" if math.isfinite(cs) else "not reached")
@@ -157,6 +151,15 @@ def markdown(table: dict, at: list[int]) -> str:
             cells.append(_reach_cell(e.get("steps_to_success")))
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _cell(at: dict, key: str) -> str:
+    """mean ± std over the seeds that reached this step; "(k/n)" when not all did."""
+    m, sd = at[f"{key}_mean"], at[f"{key}_std"]
+    if not math.isfinite(m):
+        return "n/a"
+    n, total = at["seeds"], len(at["per_seed"])
+    return f"{m:.2f} ± {sd:.2f}" + (f" ({n}/{total})" if n < total else "")
 
 
 def _reach_cell(st: dict | None) -> str:
