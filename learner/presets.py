@@ -157,9 +157,16 @@ PRESETS: dict[str, PPOConfig] = {
     "ur5-replay-literal": dataclasses.replace(_UR5, variant="replay", on_epochs=20, off_epochs=40),
     "ur5-ppo9": _PPO9,
 }
-# The default replay of each family: chosen by the study in docs/results/ (README, Results).
-PRESETS["fetch-replay"] = PRESETS["fetch-replay-literal"]
-PRESETS["ur5-replay"] = PRESETS["ur5-replay-literal"]
+
+# The default replay of each family, chosen by the study in docs/results/ (README, Results):
+# the paper's epochs and batches, with an off-policy epoch of 10 minibatches (not
+# batch/minibatch: 40 diverged late), rewards scaled by the running return std (value
+# clipping in raw return units held the critic back), a log-std floor of -2.3 (sigma 0.1:
+# without it sigma collapses on FetchReach's unused gripper dimension) and a learning rate
+# annealed to 0 over the run (without it FetchReach degraded after 130k).
+_STUDY = dict(off_minibatches=10, reward_scale=True, log_std_min=-2.3, lr_schedule="linear")
+PRESETS["fetch-replay"] = dataclasses.replace(PRESETS["fetch-replay-literal"], **_STUDY)
+PRESETS["ur5-replay"] = dataclasses.replace(PRESETS["ur5-replay-literal"], **_STUDY)
 
 
 def default_preset(env: str, variant: str) -> str:

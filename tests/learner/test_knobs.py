@@ -21,7 +21,7 @@ from ppor.replaymath.buffer import Batch
 from ppor.replaymath.recompute import RecomputeConfig, recompute
 from ppor.replaymath.returns import discounted_returns, scaled_rewards
 
-# A value for each knob that differs from every preset's.
+# A value for each knob that differs from the paper-literal preset's.
 NON_DEFAULT = {
     "on_epochs": 7, "off_epochs": 3, "off_minibatches": 2, "batch_size": 3000,
     "minibatch_size": 60, "buffer_size": 9000, "lr": 1e-3, "lr_schedule": "linear",
@@ -34,15 +34,15 @@ NON_DEFAULT = {
 
 def test_every_knob_reaches_the_config() -> None:
     assert {k.dest for k in KNOBS} == set(NON_DEFAULT)
-    base = get_preset("ur5-replay")
-    _, cfg = build_config("ur5-sim", "replay", None, NON_DEFAULT)
+    base = get_preset("ur5-replay-literal")
+    _, cfg = build_config("ur5-sim", "replay", "ur5-replay-literal", NON_DEFAULT)
     for k in KNOBS:
         got = getattr(cfg.recompute if k.field.startswith("recompute.") else cfg, k.dest)
         want = k.parse(NON_DEFAULT[k.dest])
         old = getattr(base.recompute if k.field.startswith("recompute.") else base, k.dest)
         assert got == want and got != old, (k.dest, got, want, old)
     # knobs left out keep the preset's value
-    _, same = build_config("ur5-sim", "replay", None, {"lr": None})
+    _, same = build_config("ur5-sim", "replay", "ur5-replay-literal", {"lr": None})
     assert same == base
 
 
@@ -267,3 +267,12 @@ def test_policy_rho_cap_bounds_the_largest_draw_probability() -> None:
     assert capped.policy_sampler().probabilities().max() == pytest.approx(bound, rel=1e-9)
     # the value sampler and the targets do not change
     np.testing.assert_array_equal(free.vtrace_targets, capped.vtrace_targets)
+
+
+def test_the_study_presets_are_the_literal_ones_plus_the_chosen_knobs() -> None:
+    for family in ("ur5", "fetch"):
+        literal, chosen = get_preset(f"{family}-replay-literal"), get_preset(f"{family}-replay")
+        assert chosen == dataclasses.replace(
+            literal, off_minibatches=10, reward_scale=True, log_std_min=-2.3, lr_schedule="linear"
+        )
+        assert literal.off_minibatches is None and not literal.reward_scale
