@@ -148,7 +148,13 @@ def test_three_processes_learn_with_the_config_files(tmp_path: Path) -> None:
             row = snap.row(role, pid)
             assert row is not None and row.age_s is not None, (role, snap)
         assert snap.row("actor", "a0").state == LIVE
-        assert snap.row("replay", "replay").values.get("batches", 0) >= 2
+
+        # the server's status row is periodic, so it may still show the first batch only
+        def served() -> int:
+            row = board.snapshot().row("replay", "replay")
+            return 0 if row is None else int(row.values.get("batches", 0))
+
+        assert wait_for(lambda: served() >= 2, 10), (served(), logs_tail())
 
         # `ppor status` from the robot host's config sees the live processes
         status = subprocess.run(

@@ -555,6 +555,11 @@ def _link_main(
         comm.start(wait=wait)
     except LinkError as exc:
         conn.send(("failed", str(exc), comm.faults()))
+        # unmapped here, not by the garbage collector at exit, which would find the
+        # records' views still exported and print a BufferError traceback on stderr
+        block.close()
+        records.put(None)
+        shipper.join(1.0)
         return
     if wait is not None:  # the first state is in; ready once the actor can read it too
         deadline = time.monotonic() + wait
