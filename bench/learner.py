@@ -138,7 +138,8 @@ def command(
             ("ratio ours / SB3 (target ≤ 0.7)", f"{ours / theirs:.3f}"),
         ]
     else:
-        rows.append(("SB3", "not installed (pip install 'ppor[peers]')"))
+        why = "not installed (pip install 'ppor[peers]')" if peers else "skipped (--no-peers)"
+        rows.append(("SB3", why))
 
     if off_epochs:
         # Fill the buffer with batches of several policy ages, then time recompute + stage.
