@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from ur5_link_support import TICK, emulator, free_port, wait_for
+from ur5_link_support import TICK, emulator, wait_for
 
 from ppor.ur5.link.arm import LinkArm, LinkFatal, connect_ur5
 from ppor.ur5.link.comm_process import (
@@ -31,7 +31,7 @@ from ppor.ur5.link.comm_process import (
     ProcessCommunicator,
     ProcessWatch,
 )
-from ppor.ur5.link.communicator import FaultKind, LinkConfig, LinkError, UR5Communicator
+from ppor.ur5.link.communicator import FaultKind, LinkConfig, UR5Communicator
 from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator
 from ppor.ur5.link.seqlock import SeqlockRecord
 from ppor.ur5.sim.setups import UR5_DEFAULT
@@ -107,25 +107,35 @@ def _block(kind: str, n: int) -> tuple[float, float]:
     return start, time.monotonic()
 
 
-# ------------------------------------------------------------------ (a) a blocked actor
-@pytest.mark.parametrize("kind", ["sleep", "gil"])
-def test_commands_flow_while_the_actor_is_blocked(kind: str) -> None:
+@contextlib.contextmanager
+def _moving(
+    kind: type[ProcessCommunicator] | type[UR5Communicator],
+) -> Iterator[tuple[_RemoteEmulator, Any, int]]:
+    """An emulator in its own process, a started communicator already sending speedj, and
+    the loop count that holds the GIL for 0.25 s; the communicator is closed on exit."""
     with remote_emulator() as emu:
         config = LinkConfig(port=emu.port, dashboard_port=emu.dashboard_port)
-        comm = ProcessCommunicator(config).start(wait=5.0)
+        comm = kind(config).start(wait=5.0)
         n = _gil_holder(0.25)
         try:
             comm.speedj(QD)
             time.sleep(0.1)
-            assert comm.speedj(QD)
-            written = time.monotonic()
-            start, end = _block(kind, n)
-            assert comm.speedj(QD)  # the newest action; the actor sends nothing after it
-            last = time.monotonic()
-            time.sleep(TIMEOUT + 0.3)
-            cmds = emu.commands(start - 0.02)
+            yield emu, comm, n
         finally:
             comm.close()
+
+
+# ------------------------------------------------------------------ (a) a blocked actor
+@pytest.mark.parametrize("kind", ["sleep", "gil"])
+def test_commands_flow_while_the_actor_is_blocked(kind: str) -> None:
+    with _moving(ProcessCommunicator) as (emu, comm, n):
+        assert comm.speedj(QD)
+        written = time.monotonic()
+        start, end = _block(kind, n)
+        assert comm.speedj(QD)  # the newest action; the actor sends nothing after it
+        last = time.monotonic()
+        time.sleep(TIMEOUT + 0.3)
+        cmds = emu.commands(start - 0.02)
     assert end - start >= 0.15
     during = [(t, k) for t, k in cmds if start <= t <= end]
     # 125 Hz while blocked: the gaps are the emulator's and the host's jitter, not 200 ms.
@@ -142,18 +152,10 @@ def test_commands_flow_while_the_actor_is_blocked(kind: str) -> None:
 
 def test_a_thread_communicator_stalls_while_the_gil_is_held() -> None:
     """The control: the same block starves a communicator thread of this process."""
-    with remote_emulator() as emu:
-        config = LinkConfig(port=emu.port, dashboard_port=emu.dashboard_port)
-        comm = UR5Communicator(config).start(wait=5.0)
-        n = _gil_holder(0.25)
-        try:
-            comm.speedj(QD)
-            time.sleep(0.1)
-            start, end = _block("gil", n)
-            time.sleep(0.05)
-            cmds = emu.commands(start - 0.1)
-        finally:
-            comm.close()
+    with _moving(UR5Communicator) as (emu, _, n):
+        start, end = _block("gil", n)
+        time.sleep(0.05)
+        cmds = emu.commands(start - 0.1)
     gaps = np.diff([t for t, _ in cmds])
     assert gaps.max() >= 0.8 * (end - start)
 
@@ -361,14 +363,6 @@ def test_connect_ur5_runs_the_link_in_a_process_unless_told_otherwise() -> None:
         finally:
             arm.close()
             thread_arm.close()
-
-
-def test_unreachable_controller_is_the_same_clear_error() -> None:
-    port = free_port()
-    comm = ProcessCommunicator(LinkConfig(port=port, reconnect=False))
-    with pytest.raises(LinkError, match=f"no state from the UR controller at 127.0.0.1:{port}"):
-        comm.start(wait=0.5)
-    assert comm.faults()[0].kind is FaultKind.CONNECT_FAILED
 
 
 def test_a_link_process_that_dies_is_fatal_for_the_actor() -> None:

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from ur5_link_support import TICK, emulator, free_port, link, wait_for
 
+from ppor.ur5.link.comm_process import ProcessCommunicator
 from ppor.ur5.link.communicator import FaultKind, LinkConfig, LinkError, UR5Communicator
 from ppor.ur5.link.dashboard import DashboardClient, DashboardError, ProtectiveStopPolicy
 from ppor.ur5.sim.setups import UR5_DEFAULT
@@ -97,9 +98,13 @@ def test_non_finite_action_is_refused() -> None:
         assert not any(c.kind == "speedj" for c in emu.commands(since))
 
 
-def test_unreachable_controller_is_a_clear_error() -> None:
+@pytest.mark.parametrize("kind", [UR5Communicator, ProcessCommunicator])
+def test_unreachable_controller_is_a_clear_error(
+    kind: type[UR5Communicator] | type[ProcessCommunicator],
+) -> None:
+    """The same error from the thread and from the link process."""
     port = free_port()
-    comm = UR5Communicator(LinkConfig(port=port, reconnect=False))
+    comm = kind(LinkConfig(port=port, reconnect=False))
     with pytest.raises(LinkError, match=f"no state from the UR controller at 127.0.0.1:{port}"):
         comm.start(wait=0.5)
     assert comm.faults()[0].kind is FaultKind.CONNECT_FAILED
