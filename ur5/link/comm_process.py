@@ -17,8 +17,9 @@ named block (:class:`LinkBlock`) holds three :class:`~ppor.ur5.link.seqlock.Seql
   and the actor's ``time.monotonic()`` when it was set. The link answers each packet with
   it, and with ``stopj`` once it is older than ``speedj_timeout`` (the one monotonic clock
   of the host is shared by both processes).
-- *status* (link -> actor): fault count, halt and fatal latches, connection flags,
-  :class:`LinkStats` counters, and the record of the actor's death, if it came.
+- *status* (link -> actor), refreshed every 20 ms and at once on a fault: fault count,
+  halt and fatal latches, connection flags, :class:`LinkStats` counters, and the record
+  of the actor's death, if it came.
 
 Rare requests (movej, recover, unlocking a protective stop, fetching new faults, close) go
 over a pipe and are answered by a thread of the link process. Speedj, stopj and movej share
@@ -329,7 +330,8 @@ class _ChildCommunicator(UR5Communicator):
                 self.actor_lost(why, now)
             else:
                 self._alive = (now, self._ticks)
-        self.publish_status()
+        # no status here: the main thread publishes it every STATUS_PERIOD_S, ticks or not,
+        # and a fault publishes it at once (_fault)
         self._publish_state()
         self._take_motion()
         return super()._tick_line(now)
