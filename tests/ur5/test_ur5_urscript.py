@@ -11,6 +11,7 @@ from ppor.ur5.link.urscript import (
     SpeedJ,
     StopJ,
     URScriptError,
+    check_speedj,
     format_movej,
     format_speedj,
     format_stopj,
@@ -58,3 +59,16 @@ def test_formatting_refuses_non_finite() -> None:
         format_speedj([0, 0, math.nan, 0, 0, 0])
     with pytest.raises(URScriptError, match="6 entries"):
         format_movej([0, 0, 0])
+
+
+@pytest.mark.parametrize(
+    "args",
+    [([0, 0, math.nan, 0, 0, 0], 1.4, 0.008), ([0.1] * 5, 1.4, 0.008),
+     ([0.1] * 6, math.inf, 0.008), ([0.1] * 6, 1.4, math.nan)],
+)  # fmt: skip
+def test_check_speedj_refuses_what_formatting_refuses(args: tuple) -> None:
+    with pytest.raises(URScriptError):
+        format_speedj(*args)
+    with pytest.raises(URScriptError):
+        check_speedj(*args)
+    check_speedj([0.1] * 6, 1.4, 0.008)  # a good one passes

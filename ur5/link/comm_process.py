@@ -65,7 +65,13 @@ from ppor.clock import set_realtime_priority
 from ppor.ur5.link.communicator import UR5Communicator, _Command
 from ppor.ur5.link.faults import FaultEvent, FaultKind, LinkConfig, LinkError, LinkStats
 from ppor.ur5.link.seqlock import SeqlockRecord
-from ppor.ur5.link.urscript import URScriptError, format_movej, format_speedj, format_stopj
+from ppor.ur5.link.urscript import (
+    URScriptError,
+    check_speedj,
+    format_movej,
+    format_speedj,
+    format_stopj,
+)
 
 __all__ = [
     "KILLED",
@@ -794,7 +800,7 @@ class ProcessCommunicator:
     def speedj(self, qd: Sequence[float], a: float = 1.4, t_min: float = 0.008) -> bool:
         """Set the newest velocity action; False (and nothing sent) while halted."""
         try:
-            format_speedj(qd, a, t_min)
+            check_speedj(qd, a, t_min)  # the link process formats the line it sends
         except URScriptError as exc:
             log.error("speedj refused: %s", exc)
             return self._refuse()
@@ -805,7 +811,7 @@ class ProcessCommunicator:
 
     def stopj(self, a: float = 2.0) -> None:
         """Decelerate to rest; always accepted, sent on every tick until another command."""
-        format_stopj(a)
+        format_stopj(a)  # refuses a non-finite a here, in the caller's process
         self._write_motion(STOPJ, (0.0,) * 6, a, 0.0)
 
     def movej(

@@ -18,6 +18,7 @@ __all__ = [
     "SpeedJ",
     "StopJ",
     "URScriptError",
+    "check_speedj",
     "format_movej",
     "format_speedj",
     "format_stopj",
@@ -59,18 +60,34 @@ class MoveJ:
 Command = SpeedJ | StopJ | MoveJ
 
 
-def _num(x: float) -> str:
+def _finite(x: float) -> float:
     value = float(x)
     if not math.isfinite(value):
         raise URScriptError(f"refusing to send a non-finite number {value!r} to the controller")
-    return repr(value)
+    return value
+
+
+def _num(x: float) -> str:
+    return repr(_finite(x))
+
+
+def _joints(values: Sequence[float]) -> list[float]:
+    items = [float(v) for v in values]
+    if len(items) != 6:
+        raise URScriptError(f"a joint vector needs 6 entries, got {len(items)}")
+    return [_finite(v) for v in items]
 
 
 def _vec6(values: Sequence[float]) -> str:
-    items = list(values)
-    if len(items) != 6:
-        raise URScriptError(f"a joint vector needs 6 entries, got {len(items)}")
-    return "[" + ", ".join(_num(v) for v in items) + "]"
+    return "[" + ", ".join(repr(v) for v in _joints(values)) + "]"
+
+
+def check_speedj(qd: Sequence[float], a: float = 1.4, t_min: float = 0.008) -> None:
+    """Raise URScriptError where :func:`format_speedj` would, without building the line
+    (a process that hands the numbers to another one to send checks them here)."""
+    _joints(qd)
+    _finite(a)
+    _finite(t_min)
 
 
 def format_speedj(qd: Sequence[float], a: float = 1.4, t_min: float = 0.008) -> str:
