@@ -129,11 +129,10 @@ class _GilLoad:
 
 
 def _communicator(comm: str, config: LinkConfig, rt_priority: int) -> Communicator:
+    """``comm`` is one of COMMS (run_ur5_link_bench checks it before anything starts)."""
     if comm == "thread":
         return UR5Communicator(config).start(wait=5.0)
-    if comm == "process":
-        return ProcessCommunicator(config, rt_priority=rt_priority).start(wait=5.0)
-    raise PporError(f"unknown --comm {comm!r} (choose from {', '.join(COMMS)})")
+    return ProcessCommunicator(config, rt_priority=rt_priority).start(wait=5.0)
 
 
 def _new_fault(comm: Communicator, before: int, timeout: float) -> FaultEvent | None:
@@ -146,25 +145,24 @@ def _new_fault(comm: Communicator, before: int, timeout: float) -> FaultEvent | 
     return None
 
 
-def _link_gaps(stream: dict[str, Any]) -> int:
-    """Command gaps over 16 ms that no late packet (a packet gap over 12 ms) overlaps: the
-    communicator's own, not the emulator's."""
+def _late_packet_overlaps(start: float, length: float, stream: dict[str, Any]) -> bool:
+    """Whether a late state packet (a packet gap over 12 ms) overlaps this interval (s)."""
     late = stream.get("packet_gap_events_over_12ms", [])
-    return sum(
-        not any(p < start + length and start < p + p_len for p, p_len in late)
-        for start, length in stream.get("gap_events_over_16ms", [])
-    )
+    return any(p < start + length and start < p + p_len for p, p_len in late)
+
+
+def _link_gaps(stream: dict[str, Any]) -> int:
+    """Command gaps over 16 ms that no late packet overlaps: not the emulator's."""
+    gaps = stream.get("gap_events_over_16ms", [])
+    return sum(not _late_packet_overlaps(start, length, stream) for start, length in gaps)
 
 
 def gap_attribution(stream: dict[str, Any], probe: StallProbe) -> dict[str, Any]:
     """Every command gap over 16 ms, by cause: the host (the stall probe was late too), the
     emulator (a late state packet overlaps it), or our own (the rest)."""
-    late = stream.get("packet_gap_events_over_12ms", [])
     events = [(round(s * 1e9), round(d * 1e9)) for s, d in stream.get("gap_events_over_16ms", [])]
     rest, host = attribute(events, probe.stalls)
-    emulator = [
-        e for e in rest if any(p * 1e9 < e[0] + e[1] and e[0] < (p + q) * 1e9 for p, q in late)
-    ]
+    emulator = [e for e in rest if _late_packet_overlaps(e[0] / 1e9, e[1] / 1e9, stream)]
     own = [e for e in rest if e not in emulator]
     t0 = probe.started_ns
     return {

@@ -77,3 +77,16 @@ def test_benchmarks_print_null_not_nan() -> None:
         raise AssertionError(f"{token} in benchmark JSON")
 
     json.loads(done.stdout.strip().splitlines()[-1], parse_constant=refuse)
+
+
+def test_a_command_gap_overlapping_a_late_packet_is_the_emulators() -> None:
+    from ppor.bench.ur5_link import _link_gaps
+
+    stream = {
+        # command gaps (start s, length s): one during a late packet, one with packets on time
+        "gap_events_over_16ms": [[1.000, 0.020], [2.000, 0.018]],
+        "packet_gap_events_over_12ms": [[1.005, 0.014]],
+    }
+    assert _link_gaps(stream) == 1
+    assert _link_gaps({"gap_events_over_16ms": [[1.0, 0.02]]}) == 1
+    assert _link_gaps({}) == 0
