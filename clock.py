@@ -17,6 +17,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 _NS = 1_000_000_000
+# The GIL switch interval of a process with a time-critical thread (the actor's loop, the UR5
+# link): another thread holding the GIL gives it up after this long, not after 5 ms.
+REALTIME_SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass(frozen=True)

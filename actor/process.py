@@ -39,7 +39,12 @@ from ppor.actor.loop import (
     PolicySlot,
 )
 from ppor.actor.outbox import ReliableOutbox
-from ppor.clock import FastClock, RealtimeClock, set_realtime_priority
+from ppor.clock import (
+    REALTIME_SWITCH_INTERVAL_S,
+    FastClock,
+    RealtimeClock,
+    set_realtime_priority,
+)
 from ppor.errors import PporError
 from ppor.policy.networks import Agent
 from ppor.protocol import keys
@@ -354,7 +359,7 @@ class ActorProcess:
         import torch
 
         torch.set_num_threads(1)
-        sys.setswitchinterval(0.0005)
+        sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, self._on_signal)
             signal.signal(signal.SIGTERM, self._on_signal)

@@ -30,6 +30,7 @@ from typing import Any
 
 from ppor.bench.common import other_cpu, report, training_load
 from ppor.bench.stalls import StallProbe, attribute, probe_summary
+from ppor.clock import REALTIME_SWITCH_INTERVAL_S
 from ppor.errors import PporError
 from ppor.ur5.link.arm import Communicator
 from ppor.ur5.link.comm_process import LINK_PRIORITY, ProcessCommunicator
@@ -38,7 +39,6 @@ from ppor.ur5.link.dashboard import DashboardClient
 
 FAULTS = (("pstop", "protective stop"), ("stall 0.4", "stale stream"), ("truncate", "malformed"))
 COMMS = ("process", "thread")
-ACTOR_SWITCH_INTERVAL = 0.0005  # what actor/process.py sets
 EMULATOR_PRIORITY = 20  # above the link process (11) and the actor's loop (10)
 
 
@@ -204,7 +204,7 @@ def run_ur5_link_bench(
         raise PporError(f"unknown --comm {comm!r} (choose from {', '.join(COMMS)})")
     started = time.monotonic()
     switch = sys.getswitchinterval()
-    sys.setswitchinterval(ACTOR_SWITCH_INTERVAL)
+    sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
     load = _GilLoad() if gil_load else contextlib.nullcontext()
     affinity = set(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
     mine, other = other_cpu()

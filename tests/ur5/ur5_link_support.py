@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import sys
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from ppor.clock import REALTIME_SWITCH_INTERVAL_S
 from ppor.ur5.link.communicator import LinkConfig, UR5Communicator
 from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator
 
@@ -43,15 +45,23 @@ def emulator(**options: Any) -> Iterator[UR5Emulator]:
 def link(
     emu_options: dict[str, Any] | None = None, **link_options: Any
 ) -> Iterator[tuple[UR5Emulator, UR5Communicator]]:
-    """A running emulator and a started communicator connected to it."""
-    with emulator(**(emu_options or {})) as emu:
-        options = {"port": emu.port, "dashboard_port": emu.dashboard_port, **link_options}
-        config = LinkConfig(**options)
-        comm = UR5Communicator(config).start(wait=2.0)
-        try:
-            yield emu, comm
-        finally:
-            comm.close()
+    """A running emulator and a started communicator connected to it, under the switch
+    interval of the actor that runs a communicator thread (the emulator's threads share this
+    process's GIL; at Python's default 5 ms one of them can hold a fault's stopj past a tick).
+    """
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
+    try:
+        with emulator(**(emu_options or {})) as emu:
+            options = {"port": emu.port, "dashboard_port": emu.dashboard_port, **link_options}
+            config = LinkConfig(**options)
+            comm = UR5Communicator(config).start(wait=2.0)
+            try:
+                yield emu, comm
+            finally:
+                comm.close()
+    finally:
+        sys.setswitchinterval(switch)
 
 
 def fault_packet_time(emu: UR5Emulator, safety_mode: int, since: float) -> float:

@@ -61,7 +61,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ppor.clock import set_realtime_priority
+from ppor.clock import REALTIME_SWITCH_INTERVAL_S, set_realtime_priority
 from ppor.ur5.link.communicator import UR5Communicator, _Command
 from ppor.ur5.link.faults import FaultEvent, FaultKind, LinkConfig, LinkError, LinkStats
 from ppor.ur5.link.seqlock import SeqlockRecord
@@ -555,7 +555,7 @@ def _link_main(
     shipper = threading.Thread(target=_send_logs, args=(records, logs), name="ur5-link-log")
     shipper.daemon = True
     shipper.start()
-    sys.setswitchinterval(0.0005)
+    sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
     block = LinkBlock.attach(block_name)
     os.set_blocking(bell.fileno(), False)
     comm = _ChildCommunicator(config, block, bell.fileno(), parent_pid, stop)
