@@ -10,6 +10,7 @@ buffer, so a cycle allocates nothing; ``stats()`` summarises them on demand.
 
 from __future__ import annotations
 
+import gc
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -204,6 +205,69 @@ def set_realtime_priority(priority: int) -> str:
     except (PermissionError, OSError) as e:
         return f"no real-time priority ({e}; needs CAP_SYS_NICE): jitter depends on the load"
     return f"RT loop at SCHED_FIFO priority {priority}"
+
+
+def freeze_heap() -> None:
+    """Collect once, then move every object alive now out of the collector's sight.
+
+    A time-critical process has imported torch or MuJoCo: about 190,000 objects, which a
+    full collection traverses in 100-200 ms on this machine. Python starts one whenever the
+    long-lived objects have grown by a quarter, so sooner or later mid-cycle. Frozen, they
+    are never traversed again; the collector still frees the cycle's own garbage, which
+    takes microseconds. Call it once, after set-up and right before the loop.
+    """
+    gc.collect()
+    gc.freeze()
+
+
+class GcPauses:
+    """Every pause of the garbage collector in this process (``gc.callbacks``).
+
+    A collection stops every thread of the process, the loop's too, so a late cycle that
+    overlaps one is explained by it. Pauses over 1 ms are kept as ``(start_ns,
+    duration_ns)`` events for stall attribution (the newest ``capacity``).
+    """
+
+    KEEP_NS = 1_000_000
+
+    def __init__(self, capacity: int = 256) -> None:
+        self.collections = 0
+        self.max_ns = 0
+        self.kept = 0  # pauses over 1 ms, all of them (the log keeps the newest)
+        self._log = np.zeros((capacity, 2), dtype=np.int64)
+        self._start = 0
+
+    def _on_gc(self, phase: str, info: dict) -> None:
+        now = time.perf_counter_ns()
+        if phase == "start":
+            self._start = now
+            return
+        took = now - self._start
+        self.collections += 1
+        self.max_ns = max(self.max_ns, took)
+        if took > self.KEEP_NS:
+            self._log[self.kept % len(self._log)] = (self._start, took)
+            self.kept += 1
+
+    def install(self) -> GcPauses:
+        gc.callbacks.append(self._on_gc)
+        return self
+
+    def remove(self) -> None:
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
+
+    def events(self) -> list[tuple[int, int]]:
+        """The kept pauses as (start ns, duration ns), oldest first."""
+        n, cap = self.kept, len(self._log)
+        return [tuple(int(x) for x in self._log[i % cap]) for i in range(max(0, n - cap), n)]
+
+    def stats(self) -> dict[str, float | int]:
+        return {
+            "gc_collections": self.collections,
+            "gc_pause_max_ms": self.max_ns / 1e6,
+            "gc_pauses_over_1ms": self.kept,
+        }
 
 
 def clear_realtime_priority() -> None:

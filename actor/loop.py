@@ -1,14 +1,16 @@
 """The actor's real-time loop: act, step, record, hand off chunks; never touches the network.
 
-One cycle: adopt a new policy if one is waiting in the `PolicySlot` (a reference swap
-between cycles; the Agent was built on another thread), sample an action, step the env,
-write the row into the current chunk's preallocated arrays, hand a finished chunk (episode
-end, `chunk_max` rows or a lockstep batch boundary) to the outbox with a non-blocking
-`put`, and wait for the next cycle. Nothing here does I/O, so the same loop runs in tests,
-in the serial mode and in the actor process.
+One cycle: adopt a new policy if one is waiting in the slot (a reference swap between
+cycles; the Agent was filled elsewhere: `PolicySlot` in this process, or
+`actor.shared.SharedPolicySlot` from the bus process's shared memory), sample an action,
+step the env, write the row to a `Rollouts` (`actor.rows`: into an in-process chunk that
+goes to an outbox's non-blocking `put`, or into the shared ring to the bus process) saying
+whether it ends its chunk (episode end, `chunk_max` rows or a lockstep batch boundary), and
+wait for the next cycle. Nothing here does I/O, so the same loop runs in tests, in the
+serial mode and in the actor process.
 
 Holds: the loop does not step the env (and counts the time) while it has no policy yet,
-while a lockstep run waits for the learner, while paused, or when the outbox is full
+while a lockstep run waits for the learner, while paused, or when the outbox (or ring) is full
 (backpressure: the episode is finished first, no row is ever dropped). After a hold or a
 reset the pacing clock is re-anchored, so those gaps are not counted as cycles.
 
@@ -25,14 +27,21 @@ import collections
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
 
+from ppor.actor.histogram import Histogram
+from ppor.actor.rows import ChunkWriter, Outbox, Rollouts
 from ppor.policy.networks import Agent
-from ppor.protocol.messages import RolloutChunk
+
+__all__ = [
+    "ActorLoop", "EnvPaced", "Histogram", "LoopConfig", "Outbox", "Pacer", "PolicyHandle",
+    "PolicySlot", "Rollouts", "StopFlag",
+]  # fmt: skip
 
 log = logging.getLogger("ppor.actor.loop")
 
@@ -47,10 +56,12 @@ class Pacer(Protocol):
     def wait_next(self) -> None: ...
 
 
-class Outbox(Protocol):
-    """Where finished chunks go; `put` must never block and says False when full."""
+class StopFlag(Protocol):
+    """A stop request the loop polls every cycle (a `threading.Event`, or one in shared memory)."""
 
-    def put(self, chunk: RolloutChunk) -> bool: ...
+    def is_set(self) -> bool: ...
+
+    def set(self) -> None: ...
 
 
 class EnvPaced:
@@ -78,13 +89,15 @@ class PolicyHandle:
     `t_ns` is the Weights envelope's timestamp (the learner's `time.monotonic_ns`, same
     machine): the weights-to-action latency runs from it, or from the end of the reset or
     hold during which the weights came (the arm could not act on them sooner), to the first
-    action taken with them.
+    action taken with them. `arrived_ns`, when known, is when they reached this host (the
+    actor's bus process stamps it): the latency from it is this host's own share.
     """
 
     agent: Agent
     version: int
     iteration: int
     t_ns: int | None = None  # None: don't time it (e.g. fetched from a stored reply)
+    arrived_ns: int | None = None
 
 
 class PolicySlot:
@@ -139,52 +152,6 @@ class LoopConfig:
     deterministic: bool = False
 
 
-class Histogram:
-    """Counts of durations in fixed bins: O(1) to add on the RT thread, percentiles of the
-    whole run in microseconds on any thread (no sort, no GIL-heavy work)."""
-
-    def __init__(self, bin_ns: int = 10_000, bins: int = 20_000) -> None:
-        self.bin_ns = bin_ns
-        self.counts = np.zeros(bins + 1, np.int64)  # the last bin takes everything beyond
-        self.n = 0
-        self.total_ns = 0
-        self.max_ns = 0
-
-    def add(self, ns: int) -> None:
-        k = ns // self.bin_ns
-        self.counts[k if k < len(self.counts) - 1 else -1] += 1
-        self.n += 1
-        self.total_ns += ns
-        if ns > self.max_ns:
-            self.max_ns = ns
-
-    def quantile_ms(self, q: float) -> float:
-        """The upper edge of the bin holding the q-quantile (capped by the maximum), in ms."""
-        if self.n == 0:
-            return 0.0
-        k = int(np.searchsorted(np.cumsum(self.counts), q * self.n))
-        return min((k + 1) * self.bin_ns, self.max_ns) / 1e6
-
-    def mean_ms(self) -> float:
-        return self.total_ns / self.n / 1e6 if self.n else 0.0
-
-
-class _Chunk:
-    """Preallocated arrays of one chunk being filled."""
-
-    def __init__(self, n: int, obs_dim: int, act_dim: int) -> None:
-        self.obs = np.empty((n, obs_dim), np.float32)
-        self.next_obs = np.empty((n, obs_dim), np.float32)
-        self.action = np.empty((n, act_dim), np.float32)
-        self.reward = np.empty(n, np.float32)
-        self.terminated = np.zeros(n, np.bool_)
-        self.truncated = np.zeros(n, np.bool_)
-        self.logp_mu = np.empty(n, np.float32)
-        self.policy_version = np.empty(n, np.int64)
-        self.episode_id = np.empty(n, np.int64)
-        self.n = 0
-
-
 class ActorLoop:
     """The RT loop over one env; `run` may be called repeatedly (state carries over)."""
 
@@ -193,14 +160,18 @@ class ActorLoop:
         env: gym.Env,
         clock: Pacer,
         slot: PolicySlot,
-        outbox: Outbox,
+        outbox: Outbox | Rollouts,
         *,
         actor_id: str = "actor",
         config: LoopConfig | None = None,
         seq_base: int = 0,
         episode_base: int = 0,
-        stop: threading.Event | None = None,
+        stop: StopFlag | None = None,
+        paused: Callable[[], bool] | None = None,
     ) -> None:
+        """`outbox`: an Outbox (chunks are made here, numbered from `seq_base`) or a
+        Rollouts, which numbers its chunks itself. `paused`: a pause request from outside
+        (e.g. shared memory), besides `pause()`."""
         self.env = env
         self.clock = clock
         self.slot = slot
@@ -220,19 +191,22 @@ class ActorLoop:
         self.rng = np.random.default_rng(cfg.seed)
         self._reset_seed: int | None = cfg.seed
         self.policy: PolicyHandle | None = None
-        self._chunk = _Chunk(cfg.chunk_max, self.obs_dim, self.act_dim)
-        self.held: collections.deque[RolloutChunk] = collections.deque()
-        self.next_seq = seq_base
+        self.outbox = outbox
+        self.rollouts: Rollouts = (
+            outbox
+            if hasattr(outbox, "write")
+            else ChunkWriter(outbox, actor_id, cfg.chunk_max, self.obs_dim, self.act_dim, seq_base)
+        )  # type: ignore[assignment]
         self.next_episode = episode_base
         self._episode_id = -1
         self._obs: np.ndarray | None = None
         self._ep_ret = 0.0
         self._ep_len = 0
         self.paused = False
+        self._paused_from = paused
         # counters (read by the stats thread; plain ints and floats)
         self.steps = 0
         self.cycles = 0
-        self.chunks = 0
         self.episodes = 0
         self.halts = 0  # holds that stopped the arm first
         self.swaps = 0
@@ -248,6 +222,9 @@ class ActorLoop:
         self.act_hist = Histogram()
         self._latency_ns = np.zeros(1024, np.int64)
         self.latencies = 0
+        self._arrival_ns = np.zeros(1024, np.int64)
+        self.arrivals = 0
+        self._latency_cache: dict[str, tuple[int, dict[str, float]]] = {}
         self._dt_ns = round(cfg.dt * _NS)
         self._overrun_ns = round(cfg.dt * (1.0 + cfg.overrun_tolerance) * _NS)
         self._last_wake: int | None = None
@@ -256,7 +233,30 @@ class ActorLoop:
         self._hold_reason: str | None = None
         self._hold_started = 0
         self._time_pending: int | None = None  # a swapped-in policy's t_ns, timed at its act
+        self._arrival_pending: int | None = None  # and its arrived_ns
         self._resumed_ns = 0  # monotonic ns when cycling last resumed (after a reset or hold)
+
+    # ---- chunks ------------------------------------------------------------------------------
+    @property
+    def held(self) -> collections.deque[Any]:
+        """What the outbox or ring could not take yet (chunks or rows), oldest first."""
+        return self.rollouts.held
+
+    @property
+    def next_seq(self) -> int:
+        return self.rollouts.next_seq
+
+    @property
+    def chunks(self) -> int:
+        return self.rollouts.chunks
+
+    def finish_chunk(self) -> None:
+        """Close the chunk being filled (it goes out, or is held if there is no room)."""
+        self.rollouts.finish()
+
+    def flush_held(self) -> None:
+        """Hand held chunks or rows on, oldest first, while there is room."""
+        self.rollouts.flush()
 
     # ---- control (any thread) --------------------------------------------------------------
     @property
@@ -325,7 +325,7 @@ class ActorLoop:
         at_boundary = self._obs is None
         if at_boundary and self.held:
             return "backpressure"
-        if at_boundary and self.paused:
+        if at_boundary and (self.paused or (self._paused_from is not None and self._paused_from())):
             return "pause"
         b = self.cfg.lockstep_batch
         if b is not None and self.policy.iteration < self.steps // b:
@@ -342,9 +342,10 @@ class ActorLoop:
                 log.info("actor %s: waiting for the first weights", self.actor_id)
             elif reason == "backpressure":
                 log.warning(
-                    "actor %s: outbox full, holding with %d chunks until there is room",
+                    "actor %s: outbox full, holding with %d %s until there is room",
                     self.actor_id,
                     len(self.held),
+                    getattr(self.rollouts, "held_what", "chunks"),
                 )
             else:
                 log.debug("actor %s: holding (%s)", self.actor_id, reason)
@@ -397,6 +398,7 @@ class ActorLoop:
         self.policy = handle
         self.swaps += 1
         self._time_pending = handle.t_ns
+        self._arrival_pending = handle.arrived_ns if handle.t_ns is not None else None
 
     def _reset(self) -> None:
         obs, _ = self.env.reset(seed=self._reset_seed)
@@ -415,37 +417,35 @@ class ActorLoop:
         action, logp = policy.agent.act(obs, self.rng, self.cfg.deterministic)
         t_act = time.perf_counter_ns()
         if self._time_pending is not None:
-            since = max(self._time_pending, self._resumed_ns)
-            self._record_latency(time.monotonic_ns() - since)
+            now = time.monotonic_ns()
+            self._record_latency(now - max(self._time_pending, self._resumed_ns))
             self._time_pending = None
+            if self._arrival_pending is not None:
+                ns = max(now - max(self._arrival_pending, self._resumed_ns), 0)
+                self._arrival_ns[self.arrivals % len(self._arrival_ns)] = ns
+                self.arrivals += 1
+                self._arrival_pending = None
         np.clip(action, self._low, self._high, out=self._clipped)
         nxt, reward, terminated, truncated, info = self.env.step(self._clipped)
         self.clock.wait_next()
         wake = time.perf_counter_ns()
-        c = self._chunk
-        i = c.n
-        c.obs[i] = obs
-        c.next_obs[i] = nxt
-        c.action[i] = action
-        c.reward[i] = reward
-        c.terminated[i] = terminated
-        c.truncated[i] = truncated
-        c.logp_mu[i] = logp
-        c.policy_version[i] = policy.version
-        c.episode_id[i] = self._episode_id
-        c.n = i + 1
         self.steps += 1
         self._ep_ret += float(reward)
         self._ep_len += 1
-        self._record_cycle(wake, t_act - t0)
         done = bool(terminated or truncated)
+        b = self.cfg.lockstep_batch
+        end = (
+            done
+            or self.rollouts.pending + 1 >= self.cfg.chunk_max
+            or (b is not None and self.steps % b == 0)
+        )
+        self.rollouts.write(obs, nxt, action, reward, terminated, truncated, logp,
+                            policy.version, self._episode_id, end)  # fmt: skip
+        self._record_cycle(wake, t_act - t0)
         if done:
             self._end_episode(info)
         else:
-            self._obs = c.next_obs[i].copy()
-        b = self.cfg.lockstep_batch
-        if done or c.n >= self.cfg.chunk_max or (b is not None and self.steps % b == 0):
-            self.finish_chunk()
+            self._obs = np.array(nxt, dtype=np.float32)
 
     def _end_episode(self, info: dict[str, Any]) -> None:
         self.episodes += 1
@@ -481,38 +481,22 @@ class ActorLoop:
         self._latency_ns[self.latencies % len(self._latency_ns)] = max(ns, 0)
         self.latencies += 1
 
-    # ---- chunks ------------------------------------------------------------------------------
-    def finish_chunk(self) -> None:
-        """Hand the rows collected so far to the outbox (or hold them if it is full)."""
-        c = self._chunk
-        if c.n == 0:
-            return
-        n = c.n
-        chunk = RolloutChunk(
-            actor_id=self.actor_id,
-            chunk_seq=self.next_seq,
-            obs=c.obs[:n],
-            next_obs=c.next_obs[:n],
-            action=c.action[:n],
-            reward=c.reward[:n],
-            terminated=c.terminated[:n],
-            truncated=c.truncated[:n],
-            logp_mu=c.logp_mu[:n],
-            policy_version=c.policy_version[:n],
-            episode_id=c.episode_id[:n],
-        )
-        self.next_seq += 1
-        self.chunks += 1
-        self._chunk = _Chunk(self.cfg.chunk_max, self.obs_dim, self.act_dim)
-        if self.held or not self.outbox.put(chunk):
-            self.held.append(chunk)
-
-    def flush_held(self) -> None:
-        """Move held chunks to the outbox, oldest first, while it takes them."""
-        while self.held and self.outbox.put(self.held[0]):
-            self.held.popleft()
-
     # ---- statistics (any thread) -------------------------------------------------------------
+    def _latency_summary(self, name: str, ring: np.ndarray, count: int) -> dict[str, float]:
+        """p50/p99/max of a latency ring, recomputed only when it got new entries."""
+        cached = self._latency_cache.get(name)
+        if cached is not None and cached[0] == count:
+            return cached[1]
+        m = min(count, len(ring))
+        out: dict[str, float] = {}
+        if m:
+            lat = ring[:m] / 1e6
+            p50, p99 = np.percentile(lat, [50, 99])
+            out = {f"{name}_p50_ms": float(p50), f"{name}_p99_ms": float(p99),
+                   f"{name}_max_ms": float(lat.max())}  # fmt: skip
+        self._latency_cache[name] = (count, out)
+        return out
+
     def stats(self) -> dict[str, float | int]:
         """The loop's numbers for Stats messages (NaN-free: absent values are left out)."""
         out: dict[str, float | int] = {
@@ -532,25 +516,23 @@ class ActorLoop:
             out["cycle_p99_ms"] = ph.quantile_ms(0.99)
             out["cycle_max_ms"] = ph.max_ns / 1e6
             if self._dt_ns:
-                out["jitter_p50_ms"] = jh.quantile_ms(0.5)
-                out["jitter_p99_ms"] = jh.quantile_ms(0.99)
+                out["jitter_p50_ms"], out["jitter_p99_ms"] = jh.quantiles_ms(0.5, 0.99)
                 out["jitter_max_ms"] = jh.max_ns / 1e6
             out["act_p99_ms"] = self.act_hist.quantile_ms(0.99)
         if self.returns:
             out["return_last"] = float(self.return_last)
-            out["return_mean_100"] = float(np.mean(list(self.returns)))
+            returns = list(self.returns)
+            out["return_mean_100"] = sum(returns) / len(returns)
         if self.successes:
-            out["success_mean_100"] = float(np.mean(list(self.successes)))
+            successes = list(self.successes)
+            out["success_mean_100"] = sum(successes) / len(successes)
         if self.policy is not None:
             out["policy_version"] = self.policy.version
             out["policy_iteration"] = self.policy.iteration
-        m = min(self.latencies, len(self._latency_ns))
-        if m:
-            lat = self._latency_ns[:m] / 1e6
-            p50, p99 = np.percentile(lat, [50, 99])
-            out["weights_latency_p50_ms"] = float(p50)
-            out["weights_latency_p99_ms"] = float(p99)
-            out["weights_latency_max_ms"] = float(lat.max())
+        out.update(self._latency_summary("weights_latency", self._latency_ns, self.latencies))
+        out.update(
+            self._latency_summary("weights_arrival_latency", self._arrival_ns, self.arrivals)
+        )
         waits = dict(self.wait_s)
         if self._hold_reason is not None:  # count a hold in progress
             waits[self._hold_reason] += (time.perf_counter_ns() - self._hold_started) / _NS

@@ -58,19 +58,25 @@ def bench_fast(cycles: int, seed: int) -> dict[str, Any]:
 
 
 def bench_realtime(
-    cycles: int, seed: int, rt_priority: int = 10, probe_cpu: int | None = None
+    cycles: int,
+    seed: int,
+    rt_priority: int = 10,
+    probe_cpu: int | None = None,
+    loop_cpu: int | None = None,
 ) -> dict[str, Any]:
     """Cycle period, jitter and overruns of the wall-clock-paced env over one long episode,
     paced under SCHED_FIFO at ``rt_priority`` like the actor (0: normal scheduling)."""
-    from ppor.clock import clear_realtime_priority, set_realtime_priority
+    from ppor.clock import GcPauses, clear_realtime_priority, freeze_heap, set_realtime_priority
     from ppor.ur5.sim.reacher import make_ur5_reacher
 
     env = make_ur5_reacher(seed=seed, clock="realtime", episode_steps=cycles)
     actions = np.random.default_rng(seed).uniform(-1, 1, (cycles, 2)).astype(np.float32)
     env.reset()
     clock = env.unwrapped.clock
-    with StallProbe(priority=max(1, rt_priority), cpu=probe_cpu) as probe:
+    with StallProbe(priority=max(1, rt_priority), cpu=probe_cpu, watch_cpu=loop_cpu) as probe:
         scheduling = set_realtime_priority(rt_priority)
+        freeze_heap()  # as the actor does before its loop
+        gc_pauses = GcPauses().install()
         try:
             clock.reset_stats()
             clock.start()
@@ -78,6 +84,7 @@ def bench_realtime(
                 env.step(actions[i])
             stats = clock.stats()
         finally:
+            gc_pauses.remove()
             if rt_priority > 0:
                 clear_realtime_priority()
     env.close()
@@ -96,7 +103,10 @@ def bench_realtime(
         "jitter_max_ms": ms["jitter_max"],
         "busy_p99_ms": ms["busy_p99"],
         "overruns": stats.overruns,
-        **attribution_report("overruns", clock.overrun_events(), probe),
+        **attribution_report(
+            "overruns", clock.overrun_events(), probe, gc_pauses=gc_pauses.events()
+        ),
+        **gc_pauses.stats(),
         **probe_summary(probe),
         "scheduling": scheduling,
     }
@@ -128,7 +138,7 @@ def run_env_bench(
             if mode == "fast":
                 result = bench_fast(n, seed)
             else:
-                result = bench_realtime(n, seed, rt_priority, probe_cpu=other)
+                result = bench_realtime(n, seed, rt_priority, probe_cpu=other, loop_cpu=mine)
     finally:
         if affinity:
             os.sched_setaffinity(0, affinity)

@@ -57,7 +57,7 @@ def command(
     t0 = time.monotonic()
     with (
         training_load(other) if load else contextlib.nullcontext(),
-        StallProbe(priority=10, cpu=other) as probe,
+        StallProbe(priority=10, cpu=other, watch_cpu=mine) as probe,
     ):
         svc = Service(plan, cfg.batch_size)
         sub = svc.hub.subscribe(keys.stats(plan.run), on_stats)
@@ -75,7 +75,9 @@ def command(
             codes = svc.stop_all()
     wall = time.monotonic() - t0
     final = folder / "actor-a0.json"
-    events = json.loads(final.read_text()).get("overrun_events_ns", []) if final.exists() else []
+    doc = json.loads(final.read_text()) if final.exists() else {}
+    events = [tuple(e) for e in doc.get("overrun_events_ns", [])]
+    gc_pauses = [tuple(e) for e in doc.get("gc_pause_events_ns", [])]
     a = latest.get("actor", {})
     lrn = latest.get("learner", {})
     rep = latest.get("replay", {})
@@ -90,12 +92,23 @@ def command(
         "jitter_p99_ms": a.get("jitter_p99_ms"),
         "jitter_max_ms": a.get("jitter_max_ms"),
         "overruns": a.get("overruns"),
-        **attribution_report("overruns", [tuple(e) for e in events], probe),
+        **attribution_report("overruns", events, probe, gc_pauses=gc_pauses),
+        "gc_collections": a.get("gc_collections"),
+        "gc_pause_max_ms": a.get("gc_pause_max_ms"),
+        "gc_pauses_over_1ms": a.get("gc_pauses_over_1ms"),
         **probe_summary(probe),
         **{f"machine_{k}": v for k, v in floor.items()},
         "weights_latency_p50_ms": a.get("weights_latency_p50_ms"),
         "weights_latency_p99_ms": lat_p99,
         "weights_latency_p99_cycles": lat_p99 / (1e3 * dt),
+        # the loop's own cost of the shared-memory path: a weights swap (copy of the newest
+        # version into a pooled Agent) and a cycle's row write into the ring
+        "weights_swap_copy_mean_ms": a.get("weights_copy_mean_ms"),
+        "weights_swap_copy_max_ms": a.get("weights_copy_max_ms"),
+        "weights_swaps_copied": a.get("weights_copies"),
+        "row_write_p50_us": a.get("row_write_p50_us"),
+        "row_write_p99_us": a.get("row_write_p99_us"),
+        "row_write_max_us": a.get("row_write_max_us"),
         "idle_fraction_learning": a.get("idle_fraction"),
         "lockstep_wait_s": a.get("lockstep_wait_s"),
         "learner_iterations": lrn.get("iteration"),

@@ -49,20 +49,62 @@ def attribute(
     return own, host
 
 
+TICK_NS = 1_000_000_000 // (os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100)
+
+
+class StealCounter:
+    """The steal time of one core, from ``/proc/stat`` (one 6 µs read); None where absent."""
+
+    def __init__(self, cpu: int, path: str = "/proc/stat") -> None:
+        self.prefix = f"cpu{cpu} ".encode()
+        try:
+            self._fd: int | None = os.open(path, os.O_RDONLY)
+        except OSError:
+            self._fd = None
+
+    def read(self) -> int | None:
+        """Steal so far, in clock ticks (the 8th number of the core's line)."""
+        if self._fd is None:
+            return None
+        text = os.pread(self._fd, 4096, 0)
+        at = text.find(self.prefix)
+        if at < 0:
+            return None
+        fields = text[at : text.find(b"\n", at)].split()
+        return int(fields[8]) if len(fields) > 8 else None
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+
+def _record(buf: mp.Array, count: mp.Value, start: int, length: int) -> None:  # type: ignore[valid-type]
+    i = count.value
+    if i < len(buf) // 2:
+        buf[2 * i], buf[2 * i + 1] = start, length
+    count.value = i + 1
+
+
 def _probe_main(
     buf: mp.Array,  # type: ignore[valid-type]
     count: mp.Value,  # type: ignore[valid-type]
+    steal_buf: mp.Array,  # type: ignore[valid-type]
+    steal_count: mp.Value,  # type: ignore[valid-type]
     stop: mp.Event,  # type: ignore[valid-type]
     ready: mp.Event,  # type: ignore[valid-type]
     priority: int,
     period_ns: int,
     threshold_ns: int,
+    watch_cpu: int,
 ) -> None:
-    """The probe: sleep one period, note how late the wake-up was, again until stopped."""
+    """The probe: sleep one period, note how late the wake-up was and whether the watched
+    core's steal counter moved, again until stopped."""
     from ppor.clock import set_realtime_priority
 
     set_realtime_priority(priority)
-    cap = len(buf) // 2
+    steal = StealCounter(watch_cpu) if watch_cpu >= 0 else None
+    stolen = steal.read() if steal is not None else None
     ready.set()
     due = time.perf_counter_ns() + period_ns
     while not stop.is_set():
@@ -70,12 +112,17 @@ def _probe_main(
         now = time.perf_counter_ns()
         late = now - due
         if late > threshold_ns:
-            i = count.value
-            if i < cap:
-                buf[2 * i], buf[2 * i + 1] = due, late
-            count.value = i + 1
+            _record(buf, count, due, late)
             due = now  # re-anchor after a stall, as the loops under test do
         due += period_ns
+        if stolen is not None:
+            now_stolen = steal.read()  # type: ignore[union-attr]
+            if now_stolen is not None and now_stolen > stolen:
+                length = (now_stolen - stolen) * TICK_NS
+                _record(steal_buf, steal_count, now - length, length)
+                stolen = now_stolen
+    if steal is not None:
+        steal.close()
 
 
 @dataclass
@@ -85,20 +132,26 @@ class StallProbe:
     priority: int = 10
     cpu: int | None = None  # pin the probe here: never the loop's own core, which would
     # make the loop's own busy stretches look like the machine's
+    watch_cpu: int | None = None  # the loop's core, whose steal counter the probe follows
     period_s: float = 0.001
     threshold_s: float = 0.003
     capacity: int = 8192
     stalls: list[Event] = field(default_factory=list)
-    dropped: int = 0  # stalls beyond ``capacity`` (counted, not kept)
+    steals: list[Event] = field(default_factory=list)  # the watched core's counter moving
+    dropped: int = 0  # stalls and steals beyond ``capacity`` (counted, not kept)
 
     def __enter__(self) -> StallProbe:
         ctx = mp.get_context("spawn")
         self._buf = ctx.Array("q", 2 * self.capacity, lock=False)
         self._count = ctx.Value("q", 0, lock=False)
+        self._steal_buf = ctx.Array("q", 2 * self.capacity, lock=False)
+        self._steal_count = ctx.Value("q", 0, lock=False)
         self._stop = ctx.Event()
         ready = ctx.Event()
-        args = (self._buf, self._count, self._stop, ready, self.priority,
-                round(self.period_s * 1e9), round(self.threshold_s * 1e9))  # fmt: skip
+        watch = -1 if self.watch_cpu is None else self.watch_cpu
+        args = (self._buf, self._count, self._steal_buf, self._steal_count, self._stop, ready,
+                self.priority, round(self.period_s * 1e9), round(self.threshold_s * 1e9),
+                watch)  # fmt: skip
         self._proc = ctx.Process(target=_probe_main, args=args, name="ppor-stall-probe")
         self._proc.daemon = True
         self._proc.start()
@@ -122,26 +175,48 @@ class StallProbe:
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join()
-        n = int(self._count.value)
-        kept = min(n, self.capacity)
-        self.stalls = [(int(self._buf[2 * i]), int(self._buf[2 * i + 1])) for i in range(kept)]
-        self.dropped = n - kept
+        self.stalls, lost = _events(self._buf, int(self._count.value))
+        self.steals, lost_steals = _events(self._steal_buf, int(self._steal_count.value))
+        self.dropped = lost + lost_steals
         self.stopped_ns = time.perf_counter_ns()
+
+    def explain(self, events: list[Event]) -> tuple[list[Event], list[tuple[Event, str, Event]]]:
+        """(own, host): each host event with its evidence, ``probe`` (a probe stall) or
+        ``steal`` (the loop core's steal counter moved), probe first."""
+        rest, by_probe = attribute(events, self.stalls)
+        own, by_steal = attribute(rest, self.steals)
+        host = [(e, "probe", p) for e, p in by_probe] + [(e, "steal", p) for e, p in by_steal]
+        return own, sorted(host)
+
+
+def _events(buf: mp.Array, n: int) -> tuple[list[Event], int]:  # type: ignore[valid-type]
+    kept = min(n, len(buf) // 2)
+    return [(int(buf[2 * i]), int(buf[2 * i + 1])) for i in range(kept)], n - kept
 
 
 def attribution_report(
-    name: str, events: list[Event], probe: StallProbe, origin_ns: int | None = None
+    name: str,
+    events: list[Event],
+    probe: StallProbe,
+    origin_ns: int | None = None,
+    gc_pauses: list[Event] | None = None,
 ) -> dict:
     """The JSON fields of one kind of event: totals, own/host split, and every host
-    stall with the probe's evidence (times in ms from ``origin_ns``)."""
-    own, host = attribute(events, probe.stalls)
+    stall with the probe's evidence (times in ms from ``origin_ns``). With the process's
+    ``gc_pauses``, also how many own events a collection explains (still ours)."""
+    own, host = probe.explain(events)
     t0 = probe.started_ns if origin_ns is None else origin_ns
+    gc_fields = {}
+    if gc_pauses is not None:
+        gc_fields = {f"{name}_own_in_gc": len(attribute(own, gc_pauses, window_ns=0)[1])}
     return {
+        **gc_fields,
         f"{name}_own": len(own),
         f"{name}_host": len(host),
+        f"{name}_host_by_steal": sum(kind == "steal" for _, kind, _ in host),
         f"{name}_own_events_ms": [_ms_event(e, t0) for e in own],
         f"{name}_host_evidence_ms": [
-            {"loop": _ms_event(e, t0), "probe": _ms_event(p, t0)} for e, p in host
+            {"loop": _ms_event(e, t0), kind: _ms_event(p, t0)} for e, kind, p in host
         ],
     }
 
@@ -153,7 +228,37 @@ def probe_summary(probe: StallProbe, over_ms: float = 20.0) -> dict:
         "probe_stalls": len(probe.stalls) + probe.dropped,
         f"probe_stalls_over_{over_ms:g}ms": len(big),
         "probe_stall_max_ms": round(max((d for _, d in probe.stalls), default=0) / 1e6, 3),
+        "loop_core_steal_ms": round(sum(d for _, d in probe.steals) / 1e6, 3)
+        if probe.watch_cpu is not None
+        else None,
+        "kernel_preemption": kernel_preemption(),
     }
+
+
+def kernel_preemption() -> str:
+    """The kernel's preemption model: under ``none`` an RT task woken while another task is
+    in kernel code waits for that code to yield, which a probe on another core cannot see."""
+    with contextlib.suppress(OSError):
+        with open("/sys/kernel/debug/sched/preempt") as f:  # "none (voluntary) full"
+            text = f.read()
+        if "(" in text:
+            return text[text.index("(") + 1 : text.index(")")]
+    with contextlib.suppress(OSError):
+        with open("/proc/cmdline") as f:
+            for word in f.read().split():
+                if word.startswith("preempt="):
+                    return word.split("=", 1)[1]
+    with contextlib.suppress(OSError):
+        import gzip
+
+        with gzip.open("/proc/config.gz", "rt") as f:
+            config = set(f.read().split())
+        for model, key in (("rt", "CONFIG_PREEMPT_RT=y"), ("full", "CONFIG_PREEMPT=y"),
+                           ("voluntary", "CONFIG_PREEMPT_VOLUNTARY=y"),
+                           ("none", "CONFIG_PREEMPT_NONE=y")):  # fmt: skip
+            if key in config:
+                return model
+    return "unknown"
 
 
 def probe_floor(seconds: float, priority: int = 10) -> dict:

@@ -29,7 +29,7 @@ from collections.abc import Iterator
 from typing import Any
 
 from ppor.bench.common import other_cpu, report, training_load
-from ppor.bench.stalls import StallProbe, attribute, probe_summary
+from ppor.bench.stalls import StallProbe, probe_summary
 from ppor.clock import REALTIME_SWITCH_INTERVAL_S
 from ppor.errors import PporError
 from ppor.ur5.link.arm import Communicator
@@ -158,10 +158,11 @@ def _link_gaps(stream: dict[str, Any]) -> int:
 
 
 def gap_attribution(stream: dict[str, Any], probe: StallProbe) -> dict[str, Any]:
-    """Every command gap over 16 ms, by cause: the host (the stall probe was late too), the
-    emulator (a late state packet overlaps it), or our own (the rest)."""
+    """Every command gap over 16 ms, by cause: the host (the stall probe was late too, or the
+    loop core's steal counter moved), the emulator (a late state packet overlaps it), or our
+    own (the rest)."""
     events = [(round(s * 1e9), round(d * 1e9)) for s, d in stream.get("gap_events_over_16ms", [])]
-    rest, host = attribute(events, probe.stalls)
+    rest, host = probe.explain(events)
     emulator = [e for e in rest if _late_packet_overlaps(e[0] / 1e9, e[1] / 1e9, stream)]
     own = [e for e in rest if e not in emulator]
     t0 = probe.started_ns
@@ -171,8 +172,9 @@ def gap_attribution(stream: dict[str, Any], probe: StallProbe) -> dict[str, Any]
         "gaps_over_16ms_emulator": len(emulator),
         "gaps_over_16ms_own_events_ms": [_ms_pair(e, t0) for e in own],
         "gaps_over_16ms_host_evidence_ms": [
-            {"gap": _ms_pair(e, t0), "probe": _ms_pair(q, t0)} for e, q in host
+            {"gap": _ms_pair(e, t0), kind: _ms_pair(q, t0)} for e, kind, q in host
         ],
+        "gaps_over_16ms_host_by_steal": sum(kind == "steal" for _, kind, _ in host),
         "emulator_packets_late_over_8_8ms": stream.get("packets_late_over_8_8ms"),
         "emulator_packet_interval_p99_ms": stream.get("packet_intervals_ms", {}).get("p99"),
     }
@@ -213,7 +215,7 @@ def run_ur5_link_bench(
     try:
         with (
             training_load(other) if train_load else contextlib.nullcontext(),
-            StallProbe(priority=max(1, rt_priority), cpu=other) as probe,
+            StallProbe(priority=max(1, rt_priority), cpu=other, watch_cpu=mine) as probe,
             _emulator(firmware, in_process) as (port, dash_port),
         ):
             config = LinkConfig(port=port, dashboard_port=dash_port, unlock_delay=0.2)
@@ -327,6 +329,11 @@ def render(result: dict[str, Any], as_json: bool) -> None:
             "stall probe: stalls / max",
             f"{result['probe_stalls']} / {result['probe_stall_max_ms']} ms",
         ),
+        (
+            "  host gaps seen as steal of the link's core",
+            str(result["gaps_over_16ms_host_by_steal"]),
+        ),
+        ("steal of the link's core (hypervisor)", f"{result['loop_core_steal_ms']} ms"),
         ("state packet gap p99 / max (emulator clock)", _pair(result, "packet_gap")),
         ("state packets late > 16 ms", str(result["packet_gaps_over_16ms"])),
         ("packet sent -> command received p99 / max", _pair(result, "response")),

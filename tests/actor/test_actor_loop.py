@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import torch
 
+from ppor.actor.feeder import WeightsFeeder
 from ppor.actor.loop import ActorLoop, LoopConfig, PolicyHandle, PolicySlot
-from ppor.actor.process import WeightsFeeder
 from ppor.clock import FastClock
 from ppor.envs.registry import make_env
 from ppor.policy.networks import Agent

@@ -9,12 +9,11 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import IO
 
 import numpy as np
-import pytest
 import torch
 
 from ppor.policy.networks import Agent
@@ -29,7 +28,7 @@ from ppor.protocol.messages import (
     RolloutChunk,
     Stats,
 )
-from ppor.protocol.transport import Transport, ZenohTransport, free_port, loopback_endpoint
+from ppor.protocol.transport import Transport, ZenohTransport
 from ppor.service.status import DEAD, LIVE, attach
 
 RUN = "actor-proc"
@@ -105,21 +104,6 @@ def start_actor(endpoint: str, actor_id: str, *extra: str) -> subprocess.Popen[s
     return subprocess.Popen(
         cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
     )
-
-
-@pytest.fixture
-def endpoint() -> str:
-    return loopback_endpoint(free_port())
-
-
-@pytest.fixture
-def procs() -> Iterator[list[subprocess.Popen[str]]]:
-    started: list[subprocess.Popen[str]] = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
 
 
 def test_actor_streams_resends_until_acked_reports_stats_and_exits_clean(

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import gc
 import time
 
 import pytest
 
-from ppor.clock import CycleStats, FastClock, RealtimeClock, make_clock
+from ppor.clock import CycleStats, FastClock, GcPauses, RealtimeClock, freeze_heap, make_clock
 
 
 def test_fast_clock_returns_at_once_and_counts_cycles() -> None:
@@ -70,3 +71,39 @@ def test_make_clock() -> None:
     assert isinstance(make_clock("realtime", 0.04), RealtimeClock)
     with pytest.raises(ValueError):
         make_clock("slow", 0.04)
+
+
+def test_gc_pauses_records_every_collection_and_keeps_the_long_ones() -> None:
+    class Node:
+        def __init__(self) -> None:
+            self.me = self  # a cycle: only the collector frees it
+
+    pauses = GcPauses().install()
+    gc.disable()  # the explicit collection below is then the only one
+    try:
+        garbage = [Node() for _ in range(200_000)]
+        del garbage
+        t0 = time.perf_counter_ns()
+        gc.collect()
+        took = time.perf_counter_ns() - t0
+    finally:
+        gc.enable()
+        pauses.remove()
+    assert pauses.collections == 1
+    assert 0 < pauses.max_ns <= took
+    if took > 2 * GcPauses.KEEP_NS:  # 200,000 cycles to free: milliseconds on any machine
+        start, length = pauses.events()[-1]
+        assert t0 <= start and length > GcPauses.KEEP_NS
+    assert pauses.stats()["gc_pauses_over_1ms"] == pauses.kept == len(pauses.events())
+    seen = pauses.collections
+    gc.collect()
+    assert pauses.collections == seen  # removed: no longer called
+
+
+def test_freeze_heap_takes_every_live_object_out_of_collections() -> None:
+    keep = [object() for _ in range(1000)]
+    try:
+        freeze_heap()
+        assert gc.get_freeze_count() >= len(keep)
+    finally:
+        gc.unfreeze()

@@ -12,7 +12,7 @@ import sys
 import time
 
 from ppor.bench.common import json_line
-from ppor.bench.stalls import StallProbe, attribute, attribution_report
+from ppor.bench.stalls import StallProbe, StealCounter, attribute, attribution_report
 from ppor.clock import RealtimeClock
 
 MS = 1_000_000
@@ -31,6 +31,44 @@ def test_a_stall_seen_by_both_is_host_and_one_seen_only_by_the_loop_is_own() -> 
     assert [e for e, _ in host] == [events[0], events[1]]
     assert host[0][1] == probe[0]
     assert attribute(events, []) == (events, [])
+
+
+def test_a_stall_met_only_by_the_loop_cores_steal_is_host_with_that_evidence() -> None:
+    probe = StallProbe(watch_cpu=0)
+    probe.stalls = [(1000 * MS, 30 * MS)]
+    probe.steals = [(2000 * MS, 10 * MS)]  # the counter moved by one 10 ms tick
+    probe.started_ns = 0
+    events = [(1005 * MS, 8 * MS), (2003 * MS, 6 * MS), (3000 * MS, 6 * MS)]
+    own, host = probe.explain(events)
+    assert own == [events[2]]
+    assert host == [(events[0], "probe", probe.stalls[0]), (events[1], "steal", probe.steals[0])]
+    rep = attribution_report("overruns", events, probe)
+    assert (rep["overruns_own"], rep["overruns_host"], rep["overruns_host_by_steal"]) == (1, 2, 1)
+    assert rep["overruns_host_evidence_ms"][1] == {"loop": [2003.0, 6.0], "steal": [2000.0, 10.0]}
+    # a collection overlapping the own one explains it (it stays ours)
+    gc_pauses = [(2999 * MS, 3 * MS)]
+    assert (
+        attribution_report("overruns", events, probe, gc_pauses=gc_pauses)["overruns_own_in_gc"]
+        == 1
+    )
+    assert attribution_report("overruns", events, probe, gc_pauses=[])["overruns_own_in_gc"] == 0
+
+
+def test_the_steal_counter_reads_its_cores_eighth_number(tmp_path) -> None:
+    stat = tmp_path / "stat"
+    stat.write_text(
+        "cpu  9 9 9 9 9 9 9 99 0 0\ncpu0 1 2 3 4 5 6 7 42 0 0\ncpu1 1 2 3 4 5 6 7 8 0 0\n"
+    )
+    c0, c1 = StealCounter(0, str(stat)), StealCounter(1, str(stat))
+    assert (c0.read(), c1.read()) == (42, 8)
+    stat.write_text(
+        "cpu  9 9 9 9 9 9 9 99 0 0\ncpu0 1 2 3 4 5 6 7 45 0 0\ncpu1 1 2 3 4 5 6 7 8 0 0\n"
+    )
+    assert c0.read() == 45  # re-read from the start each time, as /proc/stat is
+    assert StealCounter(7, str(stat)).read() is None
+    assert StealCounter(0, str(tmp_path / "absent")).read() is None
+    c0.close()
+    c1.close()
 
 
 def test_the_probe_records_a_stall_of_its_own_process() -> None:

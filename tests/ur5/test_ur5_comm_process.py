@@ -22,6 +22,7 @@ import numpy as np
 import pytest
 from ur5_link_support import TICK, emulator, wait_for
 
+from ppor.ipc.seqlock import SeqlockRecord
 from ppor.ur5.link.arm import LinkArm, LinkFatal, connect_ur5
 from ppor.ur5.link.comm_process import (
     KILLED,
@@ -33,7 +34,6 @@ from ppor.ur5.link.comm_process import (
 )
 from ppor.ur5.link.communicator import FaultKind, LinkConfig, UR5Communicator
 from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator
-from ppor.ur5.link.seqlock import SeqlockRecord
 from ppor.ur5.sim.setups import UR5_DEFAULT
 
 QD = [0.0, 0.1, -0.1, 0.0, 0.0, 0.0]

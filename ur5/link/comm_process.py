@@ -7,7 +7,7 @@
 decoding and rollout encoding then share no GIL and no scheduler slot with the 125 Hz link.
 
 Per tick nothing but shared memory is used, and neither side ever waits for the other. One
-named block (:class:`LinkBlock`) holds three :class:`~ppor.ur5.link.seqlock.SeqlockRecord`:
+named block (:class:`LinkBlock`) holds three :class:`~ppor.ipc.seqlock.SeqlockRecord`:
 
 - *state* (link -> actor): the newest packet's fields that the arm and the reacher read,
   with the packet count and arrival time. After each write the link writes a byte to a
@@ -51,8 +51,7 @@ import signal
 import sys
 import threading
 import time
-import types
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 from multiprocessing.connection import Connection
@@ -61,10 +60,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from ppor.clock import REALTIME_SWITCH_INTERVAL_S, set_realtime_priority
+from ppor.clock import REALTIME_SWITCH_INTERVAL_S, freeze_heap, set_realtime_priority
+from ppor.ipc.seqlock import SeqlockRecord
+from ppor.ipc.spawn import bare_main
 from ppor.ur5.link.communicator import UR5Communicator, _Command
 from ppor.ur5.link.faults import FaultEvent, FaultKind, LinkConfig, LinkError, LinkStats
-from ppor.ur5.link.seqlock import SeqlockRecord
 from ppor.ur5.link.urscript import (
     URScriptError,
     check_speedj,
@@ -569,6 +569,7 @@ def _link_main(
         records.put(None)
         shipper.join(1.0)
         return
+    freeze_heap()  # the tick thread runs from here on
     if wait is not None:  # the first state is in; ready once the actor can read it too
         deadline = time.monotonic() + wait
         while block.state.newest == 0 and time.monotonic() < deadline:
@@ -597,23 +598,6 @@ def _link_main(
 
 
 # ---------------------------------------------------------------------------- actor side
-_spawn_lock = threading.Lock()
-
-
-@contextlib.contextmanager
-def _bare_main() -> Iterator[None]:
-    """Hide ``__main__`` while spawning: spawn re-runs it in the child, and for ``ppor``
-    that is the whole CLI (about 2 s and 240 MB with torch); the link needs none of it."""
-    with _spawn_lock:
-        main = sys.modules.get("__main__")
-        sys.modules["__main__"] = types.ModuleType("__main__")
-        try:
-            yield
-        finally:
-            if main is not None:
-                sys.modules["__main__"] = main
-
-
 def _forward_logs(logs: Connection, stop: threading.Event) -> None:
     """Log the link process's records here, under their own logger names."""
     while not stop.is_set():
@@ -680,7 +664,7 @@ class ProcessCommunicator:
             daemon=True,  # terminated (SIGTERM: stopj, close) if this process exits unclosed
         )
         try:
-            with _bare_main():
+            with bare_main():
                 self._proc.start()
         except OSError as exc:
             self._proc = None

@@ -635,6 +635,9 @@ def serve(
     stop: threading.Event | None = None,
 ) -> None:
     """Run a started emulator, injecting scheduled faults, until ``duration`` s or ``stop``."""
+    from ppor.clock import freeze_heap
+
+    freeze_heap()  # no full collection under the tick thread, which keeps controller time
     stop = stop or threading.Event()
     start = time.monotonic()
     pending = sorted(schedule)

@@ -16,11 +16,14 @@ times; then :meth:`SeqlockRecord.read` returns None and the caller keeps what it
 writer killed mid-write leaves its slot odd, and readers go on getting the other one.
 
 One writer per record: a process with several writing threads serialises them itself.
+The payload is float64 values, or with ``dtype=np.uint64`` raw 8-byte words (bit-exact:
+packed float32 parameters, counters), copied and checked the same way.
 """
 
 from __future__ import annotations
 
 import zlib
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -31,16 +34,22 @@ _HEAD = 3  # version, number, crc
 
 
 class SeqlockRecord:
-    """``n`` float64 values at ``offset`` in ``buf``; see the module docstring."""
+    """``n`` float64 values (or 8-byte words of ``dtype``) at ``offset`` in ``buf``; see the
+    module docstring."""
 
-    def __init__(self, buf: memoryview, offset: int, n: int, *, tries: int = 8) -> None:
+    def __init__(
+        self, buf: memoryview, offset: int, n: int, *, tries: int = 8, dtype: type = np.float64
+    ) -> None:
         if offset % 8:
             raise ValueError("a seqlock record must be 8-byte aligned")
+        if np.dtype(dtype).itemsize != 8:
+            raise ValueError("a seqlock record holds 8-byte values")
         self.n = n
         self.tries = tries
+        self.dtype = np.dtype(dtype)
         words = self.words(n)
         self._u: NDArray[np.uint64] = np.frombuffer(buf, np.uint64, words, offset)
-        self._f: NDArray[np.float64] = np.frombuffer(buf, np.float64, words, offset)
+        self._f: NDArray[Any] = np.frombuffer(buf, self.dtype, words, offset)
         self._slot = _HEAD + n
         self._written = int(self._u[0])  # a writer continues the numbering it finds
 
@@ -58,7 +67,7 @@ class SeqlockRecord:
         """Number of the last complete record (0: none yet); one aligned load."""
         return int(self._u[0])
 
-    def write(self, values: NDArray[np.float64]) -> int:
+    def write(self, values: NDArray[Any]) -> int:
         """Publish ``values`` (length ``n``) as the next record; its number."""
         number = self._written + 1
         base = 1 + (number & 1) * self._slot
@@ -75,7 +84,7 @@ class SeqlockRecord:
         self._written = number
         return number
 
-    def read(self) -> tuple[int, NDArray[np.float64]] | None:
+    def read(self) -> tuple[int, NDArray[Any]] | None:
         """(number, a private copy of the values) of the newest record, or None."""
         u = self._u
         for _ in range(self.tries):
@@ -89,12 +98,12 @@ class SeqlockRecord:
             copy = u[base + 1 : base + _HEAD + self.n].copy()
             if int(u[base]) != before:
                 continue
-            payload = copy[_HEAD - 1 :].view(np.float64)
+            payload = copy[_HEAD - 1 :].view(self.dtype)
             if int(copy[1]) != _crc(copy[:1], payload):
                 continue
             return int(copy[0]), payload
         return None
 
 
-def _crc(number: NDArray[np.uint64], payload: NDArray[np.float64]) -> int:
+def _crc(number: NDArray[np.uint64], payload: NDArray[Any]) -> int:
     return zlib.crc32(payload, zlib.crc32(number))

@@ -1,0 +1,347 @@
+"""The shared memory between the actor's RT loop and its bus process, and who writes what.
+
+One block (:class:`ActorBlock`), created by the actor process for its env's dimensions and
+attached by the bus process; every word and record in it has exactly one writer:
+
+- header: magic, layout version, obs/act dims, ring capacity, stats size (the creator;
+  an attach checks magic, version and stats size);
+- bus words (the bus): ``stop`` and ``paused`` (Control commands, SIGTERM of the bus),
+  ``weights_gen`` (the newest weights generation, see below), the bus pid, and the
+  outbox's ``acked``/``unacked``/``outbox_len``/``sent``/``resent`` counters;
+- loop words (the actor): ``loop_gen``, the weights generation the loop has attached
+  (older ones may then be removed);
+- ``stats``: a :class:`~ppor.ipc.seqlock.SeqlockRecord` of the loop's numbers in the fixed
+  order of :data:`LOOP_STATS` (NaN: absent), summarised about once a second by a thread of
+  the actor process and published as Stats by the bus;
+- ``ring``: a :class:`~ppor.ipc.ring.RowRing` of :func:`~ppor.actor.rows.row_fields` rows,
+  loop to bus.
+
+Weights live in segments of their own (:class:`WeightsSegment`), created by the bus, one
+per *generation*: a generation is one architecture (hidden widths, state-dependent std,
+log-std floor, the parameters' names and shapes). Its header names the architecture (JSON,
+written once, before the generation is announced); its seqlocked record (8-byte words,
+bit-exact) holds one version: version, iteration, the envelope's send time, the bus's
+arrival time, the normaliser (count, mean, var) and every parameter as float32, in the
+manifest's order. New weights of the same architecture overwrite the record (the loop only
+ever wants the newest); another architecture makes a new segment and bumps ``weights_gen``.
+The bus removes a segment once ``loop_gen`` has passed it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ppor.actor.rows import row_fields
+from ppor.ipc.ring import RowRing
+from ppor.ipc.segment import Segment
+from ppor.ipc.seqlock import SeqlockRecord
+
+# the loop's numbers, in record order; (name, integer?)
+LOOP_STATS: tuple[tuple[str, bool], ...] = (
+    *((k, True) for k in ("cycles", "steps", "episodes", "halts", "chunks", "held", "overruns")),
+    ("swaps", True),
+    ("dt_ms", False),
+    *((k, False) for k in ("cycle_mean_ms", "cycle_p99_ms", "cycle_max_ms", "act_p99_ms")),
+    *((k, False) for k in ("jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms")),
+    *((k, False) for k in ("return_last", "return_mean_100", "success_mean_100")),
+    ("policy_version", True),
+    ("policy_iteration", True),
+    *((f"weights_latency_{q}_ms", False) for q in ("p50", "p99", "max")),
+    *((f"weights_arrival_latency_{q}_ms", False) for q in ("p50", "p99", "max")),
+    *((f"{k}_wait_s", False) for k in ("weights", "lockstep", "backpressure", "pause")),
+    ("wall_s", False),
+    ("idle_fraction", False),
+    # the shared-memory path's own
+    ("rows_written", True),
+    ("rows_held", True),
+    *((f"row_write_{q}_us", False) for q in ("p50", "p99", "max")),
+    ("weights_copies", True),
+    *((f"weights_copy_{q}_ms", False) for q in ("mean", "max", "last")),
+    ("weights_generation", True),
+    ("weights_refused_arch", True),
+    ("weights_build_ms", False),
+    ("stats_thread_ms_max", False),
+    ("stats_thread_ms_mean", False),
+    ("gc_collections", True),
+    ("gc_pause_max_ms", False),
+    ("gc_pauses_over_1ms", True),
+)
+_STATS_AT = {name: i for i, (name, _) in enumerate(LOOP_STATS)}
+
+
+def encode_stats(values: Mapping[str, Any], out: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``values`` into ``out`` in :data:`LOOP_STATS` order (absent ones NaN; others dropped)."""
+    out[:] = math.nan
+    for k, v in values.items():
+        i = _STATS_AT.get(k)
+        if i is not None and isinstance(v, (int, float)):
+            out[i] = float(v)
+    return out
+
+
+def decode_stats(v: NDArray[np.float64]) -> dict[str, float | int]:
+    """The loop's numbers back from a stats record (NaN-free, integers as int)."""
+    out: dict[str, float | int] = {}
+    for (name, integer), x in zip(LOOP_STATS, v.tolist(), strict=True):
+        if x == x:  # not NaN
+            out[name] = int(x) if integer else x
+    return out
+
+
+# bus words, loop words (indices of 8-byte words in their cache lines)
+STOP, PAUSED, WEIGHTS_GEN, BUS_PID, ACKED, UNACKED, OUTBOX_LEN, SENT = range(8)
+LOOP_GEN = 0
+
+
+class ActorBlock:
+    """The named block of one actor; see the module docstring."""
+
+    MAGIC = 0x31_6B_6C_62_72_6F_70_70  # b"pporblk1", little-endian
+    VERSION = 1
+    _HEAD, _BUS, _LOOP = 0, 64, 128
+    _STATS = 192
+
+    def __init__(self, shm: Segment, owner: bool) -> None:
+        self.shm = shm
+        self.owner = owner
+        head = np.frombuffer(shm.buf, np.uint64, 8, 0)
+        ours = (self.MAGIC, self.VERSION, len(LOOP_STATS))
+        if not owner and (int(head[0]), int(head[1]), int(head[5])) != ours:
+            raise ValueError(f"shared memory {shm.name!r} is not an actor block of this build")
+        self.obs_dim, self.act_dim, self.ring_rows = (int(x) for x in head[2:5])
+        self.bus: NDArray[np.int64] = np.frombuffer(shm.buf, np.int64, 8, self._BUS)
+        self.loop: NDArray[np.int64] = np.frombuffer(shm.buf, np.int64, 8, self._LOOP)
+        self.stats = SeqlockRecord(shm.buf, self._STATS, len(LOOP_STATS))
+        self.ring = RowRing(
+            shm.buf,
+            self._ring_at(),
+            self.ring_rows,
+            row_fields(self.obs_dim, self.act_dim),
+            create=owner,
+        )
+        if owner:
+            head[5] = len(LOOP_STATS)
+            head[0], head[1] = self.MAGIC, self.VERSION
+
+    @classmethod
+    def _ring_at(cls) -> int:
+        end = cls._STATS + SeqlockRecord.nbytes(len(LOOP_STATS))
+        return (end + 63) // 64 * 64
+
+    @classmethod
+    def create(cls, obs_dim: int, act_dim: int, ring_rows: int) -> ActorBlock:
+        size = cls._ring_at() + RowRing.nbytes(ring_rows, row_fields(obs_dim, act_dim))
+        shm = Segment(create=True, size=size)
+        head = np.frombuffer(shm.buf, np.uint64, 8, 0)
+        head[2:5] = (obs_dim, act_dim, ring_rows)
+        del head
+        return cls(shm, owner=True)
+
+    @classmethod
+    def attach(cls, name: str) -> ActorBlock:
+        return cls(Segment(name=name), owner=False)
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    def segment_name(self, generation: int) -> str:
+        """The name of weights generation ``generation``'s segment."""
+        return f"{self.name.lstrip('/')}_w{generation}"
+
+    def read_stats(self) -> dict[str, float | int]:
+        """The newest loop numbers (empty before the first)."""
+        got = self.stats.read()
+        return {} if got is None else decode_stats(got[1])
+
+    def close(self) -> None:
+        """Unmap; the owner also removes the name."""
+        self.bus = self.loop = None  # type: ignore[assignment]
+        self.stats = self.ring = None  # type: ignore[assignment]
+        self.shm.close()
+        if self.owner:
+            self.shm.unlink()
+
+
+# ---------------------------------------------------------------------------------- weights
+Manifest = list[tuple[str, tuple[int, ...]]]
+
+_HDR_WORDS = 8  # magic, generation, obs_dim, act_dim, n_params, json bytes, -, -
+_NONE = -1  # an untimed version's send time
+_FIXED = 5  # version, iteration, sent_ns, arrived_ns, norm_count
+
+
+def architecture_meta(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """The architecture keys of a Weights message's meta, as they came (parsed by the loop,
+    with `ppor.policy.weights.architecture_of`, so there is one parser)."""
+    return {k: meta.get(k) for k in ("hidden", "state_std", "log_std_min")}
+
+
+class WeightsSegment:
+    """One generation's segment: its architecture and a seqlocked record of one version."""
+
+    MAGIC = 0x31_77_67_65_73_72_6F_70  # b"porsegw1"
+
+    def __init__(self, shm: Segment, owner: bool) -> None:
+        self.shm = shm
+        self.owner = owner
+        head = np.frombuffer(shm.buf, np.uint64, _HDR_WORDS, 0)
+        if int(head[0]) != self.MAGIC:
+            raise ValueError(f"shared memory {shm.name!r} is not a weights segment")
+        self.generation, self.obs_dim, self.act_dim, self.n_params, text = (
+            int(x) for x in head[1:6]
+        )
+        doc = json.loads(bytes(shm.buf[8 * _HDR_WORDS : 8 * _HDR_WORDS + text]))
+        self.arch: dict[str, Any] = doc["arch"]
+        self.manifest: Manifest = [(n, tuple(s)) for n, s in doc["manifest"]]
+        self.words = _FIXED + 2 * self.obs_dim + (self.n_params + 1) // 2
+        self.record = SeqlockRecord(shm.buf, self._record_at(text), self.words, dtype=np.uint64)
+
+    @staticmethod
+    def _record_at(text: int) -> int:
+        return (8 * _HDR_WORDS + text + 63) // 64 * 64
+
+    @classmethod
+    def create(
+        cls,
+        name: str,
+        generation: int,
+        obs_dim: int,
+        act_dim: int,
+        arch: Mapping[str, Any],
+        manifest: Manifest,
+    ) -> WeightsSegment:
+        blob = json.dumps({"arch": dict(arch), "manifest": manifest}).encode()
+        n_params = sum(math.prod(s) for _, s in manifest)
+        words = _FIXED + 2 * obs_dim + (n_params + 1) // 2
+        size = cls._record_at(len(blob)) + SeqlockRecord.nbytes(words)
+        shm = Segment(name=name, create=True, size=size)
+        head = np.frombuffer(shm.buf, np.uint64, _HDR_WORDS, 0)
+        head[1:6] = (generation, obs_dim, act_dim, n_params, len(blob))
+        shm.buf[8 * _HDR_WORDS : 8 * _HDR_WORDS + len(blob)] = blob
+        head[0] = cls.MAGIC  # last: the header is complete
+        del head
+        return cls(shm, owner=True)
+
+    @classmethod
+    def attach(cls, name: str) -> WeightsSegment:
+        return cls(Segment(name=name), owner=False)
+
+    # payload views -------------------------------------------------------------------------
+    def unpack(self, words: NDArray[np.uint64]) -> dict[str, Any]:
+        """The fields of one record's payload (views into ``words``)."""
+        i64, f64 = words.view(np.int64), words.view(np.float64)
+        d = self.obs_dim
+        sent = int(i64[2])
+        return {
+            "version": int(i64[0]),
+            "iteration": int(i64[1]),
+            "sent_ns": None if sent == _NONE else sent,
+            "arrived_ns": int(i64[3]),
+            "norm_count": float(f64[4]),
+            "norm_mean": f64[_FIXED : _FIXED + d],
+            "norm_var": f64[_FIXED + d : _FIXED + 2 * d],
+            "params": words[_FIXED + 2 * d :].view(np.float32)[: self.n_params],
+        }
+
+    def pack(
+        self,
+        out: NDArray[np.uint64],
+        version: int,
+        iteration: int,
+        sent_ns: int | None,
+        arrived_ns: int,
+        params: Mapping[str, NDArray[Any]],
+        mean: NDArray[Any],
+        var: NDArray[Any],
+        count: float,
+    ) -> NDArray[np.uint64]:
+        """One version into ``out`` (``words`` long), parameters in manifest order."""
+        i64, f64 = out.view(np.int64), out.view(np.float64)
+        d = self.obs_dim
+        i64[:4] = (version, iteration, _NONE if sent_ns is None else sent_ns, arrived_ns)
+        f64[4] = count
+        f64[_FIXED : _FIXED + d] = mean
+        f64[_FIXED + d : _FIXED + 2 * d] = var
+        flat = out[_FIXED + 2 * d :].view(np.float32)
+        at = 0
+        for name, shape in self.manifest:
+            n = math.prod(shape)
+            flat[at : at + n] = params[name].reshape(-1)
+            at += n
+        return out
+
+    def close(self) -> None:
+        """Unmap; the owner also removes the name."""
+        self.record = None  # type: ignore[assignment]
+        self.shm.close()
+        if self.owner:
+            self.shm.unlink()
+
+
+class WeightsOut:
+    """The bus's side: one version at a time into the current generation's segment."""
+
+    def __init__(self, block: ActorBlock) -> None:
+        self.block = block
+        self.generation = int(block.bus[WEIGHTS_GEN])
+        self._segments: dict[int, WeightsSegment] = {}
+        self._key: tuple[Any, ...] | None = None
+        self._out: NDArray[np.uint64] | None = None
+        self._lock = threading.Lock()  # the feeder's thread writes, the bus's main one collects
+        self.written = 0
+
+    def write(
+        self,
+        version: int,
+        iteration: int,
+        sent_ns: int | None,
+        arrived_ns: int,
+        meta: Mapping[str, Any],
+        params: Mapping[str, NDArray[Any]],
+        mean: NDArray[Any],
+        var: NDArray[Any],
+        count: float,
+    ) -> int:
+        """Publish a validated version; its generation (new if the architecture changed)."""
+        with self._lock:
+            arch = architecture_meta(meta)
+            manifest: Manifest = [(k, tuple(int(x) for x in a.shape)) for k, a in params.items()]
+            key = (json.dumps(arch, sort_keys=True), tuple(manifest))
+            if key != self._key:
+                self.generation += 1
+                name = self.block.segment_name(self.generation)
+                seg = WeightsSegment.create(
+                    name, self.generation, self.block.obs_dim, self.block.act_dim, arch, manifest
+                )
+                self._segments[self.generation] = seg
+                self._key = key
+                self._out = np.zeros(seg.words, np.uint64)
+            seg = self._segments[self.generation]
+            assert self._out is not None
+            seg.pack(self._out, version, iteration, sent_ns, arrived_ns, params, mean, var, count)
+            seg.record.write(self._out)
+            self.block.bus[WEIGHTS_GEN] = self.generation  # after its first version is in
+            self.written += 1
+            return self.generation
+
+    def collect(self) -> None:
+        """Remove the segments of generations the loop has moved past."""
+        seen = int(self.block.loop[LOOP_GEN])
+        with self._lock:
+            for g in [g for g in self._segments if g < seen]:
+                self._segments.pop(g).close()
+
+    def close(self) -> None:
+        """Remove every segment (the loop keeps its mapping of the one it uses)."""
+        with self._lock:
+            for seg in self._segments.values():
+                seg.close()
+            self._segments.clear()
