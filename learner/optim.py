@@ -36,12 +36,8 @@ class GroupAdam:
             for p in g:
                 p.grad = None
 
-    @torch.no_grad()
-    def clip_and_step(self, which: Sequence[int], max_norm: float | None) -> list[float]:
-        """Clip each chosen group's gradient norm to ``max_norm``, then one Adam step on them.
-
-        Returns the groups' gradient norms before clipping.
-        """
+    def _gather(self, which: Sequence[int]) -> tuple[list, ...]:
+        """Advance the chosen groups' step counts; their tensors and per-tensor Adam scalars."""
         params, grads, m, v, step_sizes, denom_scales, sizes = [], [], [], [], [], [], []
         for gi in which:
             self.steps[gi] += 1
@@ -56,6 +52,30 @@ class GroupAdam:
             step_sizes += [-self.lr / bc1] * len(g)
             denom_scales += [1.0 / math.sqrt(bc2)] * len(g)
             sizes.append(len(g))
+        return params, grads, m, v, step_sizes, denom_scales, sizes
+
+    def _adam(self, params, grads, m, v, step_sizes, denom_scales) -> None:
+        torch._foreach_lerp_(m, grads, 1.0 - self.b1)
+        torch._foreach_mul_(v, self.b2)
+        torch._foreach_addcmul_(v, grads, grads, 1.0 - self.b2)
+        denom = torch._foreach_sqrt(v)
+        torch._foreach_mul_(denom, denom_scales)
+        torch._foreach_add_(denom, self.eps)
+        torch._foreach_addcdiv_(params, m, denom, step_sizes)
+
+    @torch.no_grad()
+    def step(self, which: Sequence[int]) -> None:
+        """One Adam step on the chosen groups, without clipping or computing norms."""
+        params, grads, m, v, step_sizes, denom_scales, _ = self._gather(which)
+        self._adam(params, grads, m, v, step_sizes, denom_scales)
+
+    @torch.no_grad()
+    def clip_and_step(self, which: Sequence[int], max_norm: float | None) -> list[float]:
+        """Clip each chosen group's gradient norm to ``max_norm``, then one Adam step on them.
+
+        Returns the groups' gradient norms before clipping.
+        """
+        params, grads, m, v, step_sizes, denom_scales, sizes = self._gather(which)
         norms_t = torch.stack(torch._foreach_norm(grads))
         group_norms, coefs, start = [], [], 0
         for n in sizes:
@@ -67,13 +87,7 @@ class GroupAdam:
             for gn, n in zip(gnorms, sizes, strict=True):
                 coefs += [min(1.0, max_norm / (gn + 1e-6))] * n
             torch._foreach_mul_(grads, coefs)
-        torch._foreach_lerp_(m, grads, 1.0 - self.b1)
-        torch._foreach_mul_(v, self.b2)
-        torch._foreach_addcmul_(v, grads, grads, 1.0 - self.b2)
-        denom = torch._foreach_sqrt(v)
-        torch._foreach_mul_(denom, denom_scales)
-        torch._foreach_add_(denom, self.eps)
-        torch._foreach_addcdiv_(params, m, denom, step_sizes)
+        self._adam(params, grads, m, v, step_sizes, denom_scales)
         return gnorms
 
     def state_dict(self) -> dict:
