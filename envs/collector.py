@@ -8,12 +8,20 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
+from typing import Protocol
 
 import gymnasium as gym
 import numpy as np
 
-from ppor.policy.networks import Agent
 from ppor.replaymath.buffer import Batch
+
+
+class ActingPolicy(Protocol):
+    """What the collector acts with: ppor's PPO ``Agent``, or SAC's ``ScaledActor``."""
+
+    def act(
+        self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool = False
+    ) -> tuple[np.ndarray, float]: ...
 
 
 @dataclass(frozen=True)
@@ -26,7 +34,7 @@ class EpisodeRecord:
 class Collector:
     """Steps one env with the agent's policy; episodes continue across batches."""
 
-    def __init__(self, env: gym.Env, agent: Agent, seed: int) -> None:
+    def __init__(self, env: gym.Env, agent: ActingPolicy, seed: int) -> None:
         self.env = env
         self.agent = agent
         self.rng = np.random.default_rng(seed)

@@ -9,10 +9,11 @@ from pathlib import Path
 import typer
 
 from ppor.errors import PporError
-from ppor.learner.knobs import flag_of, with_knobs
+from ppor.learner.knobs import flag_of, with_train_knobs
 from ppor.learner.presets import PRESETS
+from ppor.learner.sac_presets import SAC_PRESETS
 
-PRESET_HELP = "hyper-parameter preset: " + ", ".join(PRESETS)
+PRESET_HELP = "hyper-parameter preset: " + ", ".join([*PRESETS, *SAC_PRESETS])
 
 
 def build_config(env: str, variant: str, preset: str | None, knobs: dict | None = None):
@@ -33,13 +34,49 @@ def build_config(env: str, variant: str, preset: str | None, knobs: dict | None 
     return name, dataclasses.replace(cfg, recompute=rc, **over).validate()
 
 
-@with_knobs
+def build_sac_config(env: str, preset: str | None, knobs: dict | None = None):
+    """SAC's preset (explicit, or the env family's) plus the given knobs."""
+    from ppor.learner.knobs import sac_overrides
+    from ppor.learner.sac_presets import default_sac_preset, get_sac_preset
+
+    name = preset or default_sac_preset(env)
+    cfg = get_sac_preset(name)
+    return name, dataclasses.replace(cfg, **sac_overrides(knobs or {})).validate()
+
+
+def build_train_config(env: str, variant: str | None, preset: str | None, knobs: dict | None):
+    """(variant, preset name, config) of ``ppor train``: a SAC preset implies variant sac,
+    and a preset of the other family than ``--variant`` is refused."""
+    is_sac_preset = preset in SAC_PRESETS
+    if variant is None:
+        variant = "sac" if is_sac_preset else "replay"
+    if variant == "sac":
+        if preset is not None and not is_sac_preset:
+            raise PporError(f"preset {preset!r} is not a SAC preset ({', '.join(SAC_PRESETS)})")
+        return (variant, *build_sac_config(env, preset, knobs))
+    if is_sac_preset:
+        raise PporError(f"preset {preset!r} is for variant sac, not {variant!r}")
+    return (variant, *build_config(env, variant, preset, knobs))
+
+
+def make_trainer(spec, resume: bool = False):  # -> Trainer
+    """The trainer of the spec's learner family (SAC, or PPO and PPO with Replay)."""
+    from ppor.learner.trainer import Trainer
+
+    if spec.config.variant == "sac":
+        from ppor.learner.sac_trainer import SACTrainer
+
+        return SACTrainer(spec, resume=resume)
+    return Trainer(spec, resume=resume)
+
+
+@with_train_knobs
 def train(
     env: str | None = typer.Option(
         None, help="fetchreach, fetchreach-dense (default), ur5-sim or gym:<id>"
     ),
     variant: str | None = typer.Option(
-        None, help="ppo (on-policy only) or replay (Algorithm 2, default)"
+        None, help="ppo (on-policy only), replay (Algorithm 2, default) or sac"
     ),
     steps: int | None = typer.Option(
         None, min=1, help="environment transitions to collect (default 150000)"
@@ -54,8 +91,8 @@ def train(
     quiet: bool = typer.Option(False, help="no progress bar"),
     knobs: dict | None = None,
 ) -> None:
-    """Train in one process (serial mode, no Zenoh): PPO or PPO with Replay."""
-    from ppor.learner.trainer import RunSpec, Trainer
+    """Train in one process (serial mode, no Zenoh): PPO, PPO with Replay or SAC."""
+    from ppor.learner.trainer import RunSpec
 
     if resume:
         if out is None:
@@ -63,12 +100,12 @@ def train(
         given = dict(env=env, variant=variant, seed=seed, preset=preset)
         spec = resumed_spec(out, given, knobs or {}, steps)
     else:
-        env, variant = env or "fetchreach-dense", variant or "replay"
+        env = env or "fetchreach-dense"
+        variant, name, cfg = build_train_config(env, variant, preset, knobs)
         seed = 0 if seed is None else seed
         out = out or Path("runs") / f"{env.replace(':', '_')}-{variant}-s{seed}"
-        name, cfg = build_config(env, variant, preset, knobs)
         spec = RunSpec(env, steps or 150_000, seed, str(out), cfg, name, threads)
-    trainer = Trainer(spec, resume=resume)
+    trainer = make_trainer(spec, resume=resume)
     _run_with_progress(trainer, quiet)
 
 
@@ -78,7 +115,7 @@ def resumed_spec(out: Path, given: dict, knobs: dict, steps: int | None):
     A flag given on the command line must agree with what the run was started with: a run
     cannot change its env or hyper-parameters halfway. Only ``--steps`` may extend it.
     """
-    from ppor.learner.knobs import split_overrides
+    from ppor.learner.knobs import sac_overrides, split_overrides
     from ppor.learner.trainer import RunSpec
 
     cfg_path = out / "config.json"
@@ -88,12 +125,15 @@ def resumed_spec(out: Path, given: dict, knobs: dict, steps: int | None):
         saved = RunSpec.from_dict(json.loads(cfg_path.read_text()))
     except (ValueError, KeyError, TypeError) as exc:
         raise PporError(f"{cfg_path} is not a ppor train config: {exc}") from None
-    over, rc_over = split_overrides(knobs)
     run_values = dict(env=saved.env, variant=saved.config.variant, seed=saved.seed)
     run_values["preset"] = saved.preset
     refuse_conflicts(out, run_values, {k: v for k, v in given.items() if v is not None})
-    refuse_conflicts(out, dataclasses.asdict(saved.config), over)
-    refuse_conflicts(out, dataclasses.asdict(saved.config.recompute), rc_over)
+    if saved.config.variant == "sac":
+        refuse_conflicts(out, dataclasses.asdict(saved.config), sac_overrides(knobs))
+    else:
+        over, rc_over = split_overrides(knobs)
+        refuse_conflicts(out, dataclasses.asdict(saved.config), over)
+        refuse_conflicts(out, dataclasses.asdict(saved.config.recompute), rc_over)
     total = saved.total_steps if steps is None else steps
     return dataclasses.replace(saved, out=str(out), total_steps=total)
 
@@ -141,7 +181,10 @@ def _run_with_progress(trainer, quiet: bool) -> None:
                 info = f"return {row['mean_return_100']:.2f}"
                 if row["success_rate_100"] == row["success_rate_100"]:
                     info += f"  success {row['success_rate_100']:.2f}"
-                info += f"  kl {row.get('approx_kl', float('nan')):.4f}"
+                if "alpha" in row:
+                    info += f"  alpha {row['alpha']:.4f}"
+                else:
+                    info += f"  kl {row.get('approx_kl', float('nan')):.4f}"
                 bar.update(task, completed=steps, info=info)
 
             rows = trainer.run(progress)
@@ -157,4 +200,6 @@ def _run_with_progress(trainer, quiet: bool) -> None:
 
 
 def register(app: typer.Typer) -> None:
-    app.command(help="Train in one process (serial mode, no Zenoh): PPO or PPO with Replay.")(train)
+    app.command(help="Train in one process (serial mode, no Zenoh): PPO, PPO with Replay or SAC.")(
+        train
+    )

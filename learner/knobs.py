@@ -3,7 +3,10 @@ and the ``LABEL=BASE FLAGS`` variants of ``ppor experiment``.
 
 Every flag defaults to "not given" (None), so a preset's value stands unless the user says
 otherwise; ``split_overrides`` turns the given ones into PPOConfig and RecomputeConfig
-overrides. Flags that take ``off`` (``--vf-clip off``) turn a mechanism off.
+overrides, ``sac_overrides`` into SACConfig overrides. Flags that take ``off``
+(``--vf-clip off``) turn a mechanism off. ``SAC_KNOBS`` are the flags only SAC has; the flags
+both families have (``--lr``, ``--gamma``, ...) are declared once, in ``KNOBS``, and a flag
+of one family given to the other is refused by name.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ class Knob:
     """One flag: ``field`` is a PPOConfig field, or ``recompute.<field>``."""
 
     field: str
-    kind: str  # "int", "float", "float|off", "bool", "str"
+    kind: str  # "int", "float", "float|off", "float|auto", "ints", "bool", "str"
     help: str
     flag: str | None = None  # default: --field-with-dashes
     min: float | None = None
@@ -52,15 +55,24 @@ class Knob:
         return typer.Option(None, self.option, help=self.help, min=self.min)
 
     def parse(self, value: Any) -> Any:
-        if self.kind != "float|off":
+        if self.kind == "ints":
+            try:
+                sizes = tuple(int(x) for x in str(value).split(",") if x.strip())
+            except ValueError:
+                sizes = ()
+            if not sizes or min(sizes) < 1:
+                raise PporError(f"{self.option} takes sizes like 256,256, got {value!r}")
+            return sizes
+        if self.kind not in ("float|off", "float|auto"):
             return value
         text = str(value).strip().lower()
-        if text in OFF_WORDS:
+        if text in (("auto",) if self.kind == "float|auto" else OFF_WORDS):
             return None
         try:
             x = float(text)
         except ValueError:
-            raise PporError(f"{self.option} takes a number or 'off', got {value!r}") from None
+            word = "auto" if self.kind == "float|auto" else "off"
+            raise PporError(f"{self.option} takes a number or '{word}', got {value!r}") from None
         if self.positive and not x > 0:
             raise PporError(f"{self.option} must be > 0 (or 'off'), got {value!r}")
         return x
@@ -75,8 +87,8 @@ KNOBS: tuple[Knob, ...] = (
         "minibatches per off-policy epoch (default batch/minibatch)",
         min=1,
     ),
-    Knob("batch_size", "int", "on-policy batch size", min=1),
-    Knob("minibatch_size", "int", "minibatch size", min=1),
+    Knob("batch_size", "int", "on-policy batch size (sac: transitions per progress row)", min=1),
+    Knob("minibatch_size", "int", "minibatch size (sac: samples per gradient step)", min=1),
     Knob("buffer_size", "int", "replay capacity in transitions", min=1),
     Knob("lr", "float", "Adam learning rate"),
     Knob("lr_schedule", "str", "learning-rate schedule: constant, or linear (to 0 at the end)"),
@@ -99,40 +111,79 @@ KNOBS: tuple[Knob, ...] = (
     Knob("recompute.lambda_decay", "bool", "λ_i = λ^(i+1) by batch age"),
     Knob("recompute.policy_rho_clip", "float|off", "cap of the policy sampler's ρ weights, or off"),
 )
+# The flags only SAC has; its fields of the same name as a PPO knob take that knob's flag.
+SAC_KNOBS: tuple[Knob, ...] = (
+    Knob("tau", "float", "sac: Polyak coefficient of the target critics"),
+    Knob("learning_starts", "int", "sac: uniform random actions and no update before", min=0),
+    Knob("train_freq", "int", "sac: env transitions between updates", min=1),
+    Knob("gradient_steps", "int", "sac: gradient steps per update", min=1),
+    Knob("target_update_interval", "int", "sac: gradient steps between target updates", min=1),
+    Knob("alpha_init", "float", "sac: initial entropy temperature α"),
+    Knob("alpha_auto", "bool", "sac: tune α to the target entropy (off: α fixed)"),
+    Knob("target_entropy", "float|auto", "sac: target entropy, or auto (−act_dim)", positive=False),
+    Knob("hidden", "ints", "sac: hidden sizes of the actor and of each critic, e.g. 256,256"),
+)
+# SACConfig fields that PPO knobs set (the discount is the recompute's γ for PPO).
+_SAC_SHARED = ("lr", "batch_size", "minibatch_size", "buffer_size", "adam_eps", "gamma")
 _BY_DEST = {k.dest: k for k in KNOBS}
+_SAC_BY_DEST = {
+    **{k.dest: k for k in SAC_KNOBS},
+    **{d: _BY_DEST[d] for d in _SAC_SHARED},
+}
+_ALL_BY_DEST = {**_BY_DEST, **_SAC_BY_DEST}
 
 
-def with_knobs(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """Adds every knob as a keyword option of a typer command; the command receives them
-    as one ``knobs`` dict (dest -> value or None)."""
-    sig = inspect.signature(fn, eval_str=True)
-    own = [p for p in sig.parameters.values() if p.name != "knobs"]
-    taken = {p.name for p in own}
-    extra = [
-        inspect.Parameter(
-            k.dest,
-            inspect.Parameter.KEYWORD_ONLY,
-            default=k.typer_option(),
-            annotation=k.annotation(),
-        )
-        for k in KNOBS
-        if k.dest not in taken
-    ]
+def _knob_options(table: tuple[Knob, ...]) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    def decorate(fn: Callable[..., Any]) -> Callable[..., Any]:
+        sig = inspect.signature(fn, eval_str=True)
+        own = [p for p in sig.parameters.values() if p.name != "knobs"]
+        taken = {p.name for p in own}
+        extra = [
+            inspect.Parameter(
+                k.dest,
+                inspect.Parameter.KEYWORD_ONLY,
+                default=k.typer_option(),
+                annotation=k.annotation(),
+            )
+            for k in table
+            if k.dest not in taken
+        ]
 
-    @functools.wraps(fn)
-    def wrapper(*args: Any, **kwargs: Any) -> Any:
-        knobs = {k.dest: kwargs.pop(k.dest) for k in KNOBS if k.dest in kwargs}
-        return fn(*args, knobs=knobs, **kwargs)
+        @functools.wraps(fn)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            knobs = {k.dest: kwargs.pop(k.dest) for k in table if k.dest in kwargs}
+            return fn(*args, knobs=knobs, **kwargs)
 
-    params = own + extra
-    wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
-    wrapper.__annotations__ = {p.name: p.annotation for p in params}
-    return wrapper
+        params = own + extra
+        wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+        wrapper.__annotations__ = {p.name: p.annotation for p in params}
+        return wrapper
+
+    return decorate
+
+
+with_knobs = _knob_options(KNOBS)
+with_knobs.__doc__ = """Adds every PPO knob as a keyword option of a typer command; the command
+receives them as one ``knobs`` dict (dest -> value or None)."""
+# ``ppor train``: the PPO knobs and SAC's own.
+with_train_knobs = _knob_options(KNOBS + SAC_KNOBS)
 
 
 def flag_of(dest: str) -> str:
     """The command-line spelling of a knob or of a plain option named ``dest``."""
-    return _BY_DEST[dest].option if dest in _BY_DEST else "--" + dest.replace("_", "-")
+    return _ALL_BY_DEST[dest].option if dest in _ALL_BY_DEST else "--" + dest.replace("_", "-")
+
+
+def sac_overrides(knobs: dict[str, Any]) -> dict[str, Any]:
+    """SACConfig overrides of the knobs that were given; a PPO-only flag is refused."""
+    out: dict[str, Any] = {}
+    for dest, value in knobs.items():
+        if value is None:
+            continue
+        if dest not in _SAC_BY_DEST:
+            raise PporError(f"{flag_of(dest)} does not apply to variant sac")
+        out[dest] = _SAC_BY_DEST[dest].parse(value)
+    return out
 
 
 def split_overrides(knobs: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -142,6 +193,8 @@ def split_overrides(knobs: dict[str, Any]) -> tuple[dict[str, Any], dict[str, An
     for dest, value in knobs.items():
         if value is None:
             continue
+        if dest not in _BY_DEST:
+            raise PporError(f"{flag_of(dest)} applies to variant sac only")
         k = _BY_DEST[dest]
         target = rc if k.field.startswith("recompute.") else cfg
         target[dest] = k.parse(value)

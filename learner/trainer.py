@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from ppor.envs.collector import Collector, EpisodeRecord
+from ppor.envs.collector import ActingPolicy, Collector, EpisodeRecord
 from ppor.envs.registry import make_env
 from ppor.errors import PporError
 from ppor.learner.checkpoint import (
@@ -29,8 +29,8 @@ from ppor.learner.checkpoint import (
 )
 from ppor.learner.presets import PPOConfig
 from ppor.learner.progress import ProgressLog
+from ppor.learner.sac_presets import SACConfig
 from ppor.learner.variants import Variant
-from ppor.policy.networks import Agent
 
 
 @dataclass(frozen=True)
@@ -41,7 +41,7 @@ class RunSpec:
     total_steps: int
     seed: int
     out: str
-    config: PPOConfig
+    config: PPOConfig | SACConfig
     preset: str
     torch_threads: int = 1
 
@@ -65,17 +65,28 @@ class RunSpec:
             out=d["out"],
             preset=d["preset"],
             torch_threads=int(d.get("torch_threads", 1)),
-            config=PPOConfig.from_dict(d["config"]),
+            config=config_from_dict(d["config"]),
         )
+
+
+def config_from_dict(d: dict[str, Any]) -> PPOConfig | SACConfig:
+    """The config of a saved run: SAC's for variant sac, PPO's otherwise."""
+    return SACConfig.from_dict(d) if d.get("variant") == "sac" else PPOConfig.from_dict(d)
 
 
 ProgressFn = Callable[[int, dict[str, float]], None]
 
 
 class Trainer:
-    """Owns the env, agent and variant of one run, and its run folder."""
+    """Owns the env, agent and variant of one run, and its run folder.
+
+    A learner family (PPO here, SAC in ``sac_trainer``) fills in ``_build``, ``_next_chunk``,
+    ``_iterate`` and its part of the checkpoint; the run folder, resume, counters and the
+    progress log are shared.
+    """
 
     CHECKPOINT = "checkpoint.pt"
+    EXTRA_FIELDS: list[str] = []
 
     def __init__(self, spec: RunSpec, resume: bool = False) -> None:
         self.spec = spec
@@ -86,9 +97,7 @@ class Trainer:
         self.env = make_env(spec.env, seed=spec.seed)
         obs_dim = self.env.observation_space.shape[0]
         act_dim = self.env.action_space.shape[0]
-        self.agent = self.cfg.build_agent(obs_dim, act_dim)
-        self.variant = Variant(self.agent, self.cfg, spec.seed)
-        self.collector = Collector(self.env, self.agent, spec.seed)
+        self._build(obs_dim, act_dim)
         self.iteration = 0
         self.wall_offset = 0.0
         self._run_start: float | None = None
@@ -100,13 +109,28 @@ class Trainer:
                 raise PporError(f"{self.out} already holds a run; pass --resume or another --out")
         (self.out / "config.json").write_text(json.dumps(spec.to_dict(), indent=2) + "\n")
 
+    def _build(self, obs_dim: int, act_dim: int) -> None:
+        """The agent, its learner (``variant``) and the collector that acts with it."""
+        self.agent = self.cfg.build_agent(obs_dim, act_dim)
+        self.variant = Variant(self.agent, self.cfg, self.spec.seed)
+        self.collector = Collector(self.env, self.agent, self.spec.seed)
+
     # -- state ------------------------------------------------------------------------------
+    def _learner_state(self) -> dict[str, Any]:
+        return {
+            "variant": self.variant.state_dict(),
+            "buffer": buffer_to_state(self.variant.buffer),
+        }
+
+    def _load_learner_state(self, st: dict[str, Any]) -> None:
+        self.variant.load_state_dict(st["variant"])
+        buffer_from_state(self.variant.buffer, st["buffer"])
+
     def state(self) -> dict[str, Any]:
         c = self.collector
         return {
             "agent": self.agent.state_dict(),
-            "variant": self.variant.state_dict(),
-            "buffer": buffer_to_state(self.variant.buffer),
+            **self._learner_state(),
             "iteration": self.iteration,
             "steps": c.total_steps,
             "episodes": c.total_episodes,
@@ -124,8 +148,7 @@ class Trainer:
         if saved.env != self.spec.env:
             raise PporError(f"run in {self.out} is on env {saved.env!r}, not {self.spec.env!r}")
         load_agent_state(self.agent, st, self.out / self.CHECKPOINT)
-        self.variant.load_state_dict(st["variant"])
-        buffer_from_state(self.variant.buffer, st["buffer"])
+        self._load_learner_state(st)
         self.iteration = int(st["iteration"])
         c = self.collector
         c.total_steps, c.total_episodes = int(st["steps"]), int(st["episodes"])
@@ -142,20 +165,29 @@ class Trainer:
         save_checkpoint(self.out / self.CHECKPOINT, self.state())
 
     # -- loop -------------------------------------------------------------------------------
+    def _next_chunk(self) -> int:
+        """Transitions of the next iteration; 0 ends the run (a tail shorter than a
+        minibatch is not collected)."""
+        n = min(self.cfg.batch_size, self.spec.total_steps - self.collector.total_steps)
+        return n if n >= self.cfg.minibatch_size else 0
+
+    def _iterate(self, n: int, progress_frac: float) -> dict[str, float]:
+        """Collect ``n`` transitions and learn from them; the iteration's statistics."""
+        batch, _ = self.collector.collect(n, policy_version=self.iteration)
+        return self.variant.iterate(batch, progress_frac)
+
     def run(self, progress: ProgressFn | None = None) -> list[dict[str, float]]:
         """Iterate until ``total_steps``; write CSV, TensorBoard and checkpoints as it goes."""
-        cfg = self.cfg
         rows: list[dict[str, float]] = []
         t_start = self._run_start = time.perf_counter()
-        with ProgressLog(self.out, append=self.iteration > 0) as log:
+        with ProgressLog(self.out, self.iteration > 0, self.EXTRA_FIELDS) as log:
             while self.collector.total_steps < self.spec.total_steps:
                 t0 = time.perf_counter()
-                n = min(cfg.batch_size, self.spec.total_steps - self.collector.total_steps)
-                if n < cfg.minibatch_size:
+                n = self._next_chunk()
+                if n == 0:
                     break
                 progress_frac = self.collector.total_steps / self.spec.total_steps
-                batch, _ = self.collector.collect(n, policy_version=self.iteration)
-                stats = self.variant.iterate(batch, progress_frac)
+                stats = self._iterate(n, progress_frac)
                 self.iteration += 1
                 dt = time.perf_counter() - t0
                 row = {
@@ -219,7 +251,7 @@ def random_policy_return(env_name: str, episodes: int, seed: int) -> float:
     return mean_return(env_name, make, episodes, seed)
 
 
-def greedy_policy_return(env_name: str, agent: Agent, episodes: int, seed: int) -> float:
+def greedy_policy_return(env_name: str, agent: ActingPolicy, episodes: int, seed: int) -> float:
     """Mean return of the policy's mean action."""
     rng = np.random.default_rng(seed)
     return mean_return(
