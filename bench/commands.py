@@ -106,9 +106,9 @@ def register(bench: typer.Typer) -> None:
     bench.command("ess", help="ESS of the IR samplers vs the trajectory-ratio horizon.")(
         ess.command
     )
-    bench.command("learner", help="Time one PPO iteration and the off-policy stage (vs SB3).")(
-        learner.command
-    )
+    bench.command(
+        "learner", help="Time one PPO iteration, the off-policy stage, or a SAC step (vs SB3)."
+    )(learner.command)
     bench.command("service", help="The three processes on loopback: actor real time.")(
         service.command
     )

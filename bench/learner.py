@@ -1,8 +1,11 @@
-"""``ppor bench learner``: one PPO iteration and the replay off-policy stage, vs SB3.
+"""``ppor bench learner``: one PPO iteration and the replay off-policy stage, vs SB3; with
+``--variant sac``, one SAC gradient step vs SB3's ``SAC.train(gradient_steps=1)``.
 
 Both implementations train on the same batch (1600 transitions, minibatch 40, 10 epochs,
-separate 64×64 tanh networks), with one torch thread, timed alternately in one process so
-that machine noise hits both alike; the figure to read is the ratio of medians.
+separate 64×64 tanh networks; for SAC a replay of the same transitions, minibatch 256,
+[256, 256] ReLU networks, UR5-sim's 8-D observation and 2-D action), with one torch thread,
+timed alternately in one process so that machine noise hits both alike; the figure to read
+is the ratio of medians.
 """
 
 from __future__ import annotations
@@ -77,6 +80,7 @@ def _sb3_trainer(batch, epochs: int, minibatch: int, seed: int):
 
 
 def command(
+    variant: str = typer.Option("ppo", help="ppo (an iteration and the replay stage) or sac"),
     batch_size: int = typer.Option(1600, min=1),
     minibatch: int = typer.Option(40, min=1),
     epochs: int = typer.Option(10, min=1),
@@ -89,8 +93,14 @@ def command(
     ),
     json_out: bool = typer.Option(False, "--json", help="one JSON line"),
 ) -> None:
-    """Time one PPO-10 iteration (ours and SB3's ``PPO.train()``) and the off-policy stage."""
+    """Time one PPO-10 iteration (ours and SB3's ``PPO.train()``) and the off-policy stage;
+    with ``--variant sac``, one SAC gradient step (ours and SB3's ``SAC.train()``)."""
     torch.set_num_threads(1)
+    if variant == "sac":
+        sac_command(repeats, peers, json_out)
+        return
+    if variant != "ppo":
+        raise PporError(f"unknown variant {variant!r} (choose ppo or sac)")
     rng = np.random.default_rng(0)
     batch = synthetic_batch(batch_size, 13, 4, 50, rng, 0)
     cfg = PPOConfig(
@@ -183,3 +193,102 @@ def iteration_costs(family: str, repeats: int) -> dict[str, float]:
         variant.iterate(batches[-1])  # warm-up, and a full buffer from here on
         out[name], _ = time_median(lambda v=variant, b=batches: v.iterate(b[0]), repeats, 0)
     return out
+
+
+SAC_OBS, SAC_ACT = 8, 2  # UR5-sim's observation and action sizes
+SAC_STORED = 10_000  # transitions in both replays when timing starts
+
+
+def _sac_transitions(n: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return {
+        "obs": rng.standard_normal((n, SAC_OBS)).astype(np.float32),
+        "next_obs": rng.standard_normal((n, SAC_OBS)).astype(np.float32),
+        "actions": rng.uniform(-1.0, 1.0, (n, SAC_ACT)).astype(np.float32),
+        "rewards": rng.standard_normal(n).astype(np.float32),
+        "terminated": (rng.random(n) < 0.01).astype(np.float32),
+    }
+
+
+def _sb3_sac(data: dict[str, np.ndarray], seed: int):
+    """An SB3 SAC with its defaults (nets [256, 256], buffer 1M, tau 0.005, ent_coef auto) and
+    its replay buffer holding ``data``."""
+    import gymnasium as gym
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.logger import configure
+
+    class SpacesOnly(gym.Env):
+        """SB3 builds its policy from an env's spaces; training never steps it."""
+
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (SAC_OBS,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (SAC_ACT,), np.float32)
+
+    model = SAC("MlpPolicy", SpacesOnly(), device="cpu", seed=seed, verbose=0)
+    for t in range(len(data["rewards"])):
+        model.replay_buffer.add(
+            data["obs"][t : t + 1],
+            data["next_obs"][t : t + 1],
+            data["actions"][t : t + 1],
+            data["rewards"][t : t + 1],
+            data["terminated"][t : t + 1] > 0,
+            [{}],
+        )
+    model._current_progress_remaining = 1.0  # train() reads it from a learn() call
+    model.set_logger(configure(None, [""]))
+    return model
+
+
+def sac_command(repeats: int, peers: bool, json_out: bool, steps_per_repeat: int = 50) -> None:
+    """Median time of one SAC gradient step (minibatch sampling included, as in SB3's
+    ``train``), ours and SB3's, in blocks of ``steps_per_repeat`` steps taken alternately."""
+    from ppor.learner.sac import SACLearner
+    from ppor.learner.sac_presets import SACConfig
+
+    cfg = SACConfig()
+    torch.manual_seed(0)
+    data = _sac_transitions(SAC_STORED, np.random.default_rng(0))
+    ours = SACLearner(cfg.build_agent(SAC_OBS, SAC_ACT), cfg, seed=0)
+    ours.replay.add(**data)
+    have_sb3 = peers and importlib.util.find_spec("stable_baselines3") is not None
+    sb3 = _sb3_sac(data, 0) if have_sb3 else None
+
+    def ours_block() -> None:
+        ours.train(steps_per_repeat)
+
+    def sb3_steps() -> None:  # SB3's own loop of one-step calls, as learn() makes them
+        for _ in range(steps_per_repeat):
+            sb3.train(gradient_steps=1, batch_size=cfg.minibatch_size)
+
+    ours_block()  # warm-up
+    if sb3 is not None:
+        sb3_steps()
+    ours_s, sb3_s = [], []
+    for _ in range(repeats):
+        ours_s.append(time_median(ours_block, 1, 0)[0] / steps_per_repeat)
+        if sb3 is not None:
+            sb3_s.append(time_median(sb3_steps, 1, 0)[0] / steps_per_repeat)
+    mine = float(np.median(ours_s))
+    payload: dict = {
+        "bench": "learner",
+        "variant": "sac",
+        "obs_dim": SAC_OBS,
+        "act_dim": SAC_ACT,
+        "minibatch": cfg.minibatch_size,
+        "hidden": list(cfg.hidden),
+        "repeats": repeats,
+        "steps_per_repeat": steps_per_repeat,
+        "sac_step_median_s": mine,
+    }
+    rows = [
+        (f"SAC gradient step (batch {cfg.minibatch_size}, 256x256), ours", f"{mine * 1e3:.2f} ms")
+    ]
+    if sb3 is not None:
+        theirs = float(np.median(sb3_s))
+        payload.update({"sb3_train_median_s": theirs, "ratio_ours_over_sb3": mine / theirs})
+        rows += [
+            ("SB3 SAC.train(gradient_steps=1, batch_size=256)", f"{theirs * 1e3:.2f} ms"),
+            ("ratio ours / SB3 (target ≤ 0.7)", f"{mine / theirs:.3f}"),
+        ]
+    else:
+        why = "not installed (pip install 'ppor[peers]')" if peers else "skipped (--no-peers)"
+        rows.append(("SB3", why))
+    report("learner (sac)", rows, payload, json_out)

@@ -1,4 +1,5 @@
-"""Adam with per-network gradient-norm clipping, in one set of foreach kernels per step.
+"""Adam with per-network gradient-norm clipping, in one set of foreach kernels per step
+(``GroupAdam``, PPO's), and Adam on one flat parameter buffer (``FlatAdam``, SAC's).
 
 ``torch.optim.Adam`` runs its multi-tensor kernel once per parameter group and adds hook and
 state bookkeeping per call; at minibatch 40 on 64×64 networks that overhead is a quarter of
@@ -36,8 +37,12 @@ class GroupAdam:
             for p in g:
                 p.grad = None
 
-    def _gather(self, which: Sequence[int]) -> tuple[list, ...]:
-        """Advance the chosen groups' step counts; their tensors and per-tensor Adam scalars."""
+    @torch.no_grad()
+    def clip_and_step(self, which: Sequence[int], max_norm: float | None) -> list[float]:
+        """Clip each chosen group's gradient norm to ``max_norm``, then one Adam step on them.
+
+        Returns the groups' gradient norms before clipping.
+        """
         params, grads, m, v, step_sizes, denom_scales, sizes = [], [], [], [], [], [], []
         for gi in which:
             self.steps[gi] += 1
@@ -52,30 +57,6 @@ class GroupAdam:
             step_sizes += [-self.lr / bc1] * len(g)
             denom_scales += [1.0 / math.sqrt(bc2)] * len(g)
             sizes.append(len(g))
-        return params, grads, m, v, step_sizes, denom_scales, sizes
-
-    def _adam(self, params, grads, m, v, step_sizes, denom_scales) -> None:
-        torch._foreach_lerp_(m, grads, 1.0 - self.b1)
-        torch._foreach_mul_(v, self.b2)
-        torch._foreach_addcmul_(v, grads, grads, 1.0 - self.b2)
-        denom = torch._foreach_sqrt(v)
-        torch._foreach_mul_(denom, denom_scales)
-        torch._foreach_add_(denom, self.eps)
-        torch._foreach_addcdiv_(params, m, denom, step_sizes)
-
-    @torch.no_grad()
-    def step(self, which: Sequence[int]) -> None:
-        """One Adam step on the chosen groups, without clipping or computing norms."""
-        params, grads, m, v, step_sizes, denom_scales, _ = self._gather(which)
-        self._adam(params, grads, m, v, step_sizes, denom_scales)
-
-    @torch.no_grad()
-    def clip_and_step(self, which: Sequence[int], max_norm: float | None) -> list[float]:
-        """Clip each chosen group's gradient norm to ``max_norm``, then one Adam step on them.
-
-        Returns the groups' gradient norms before clipping.
-        """
-        params, grads, m, v, step_sizes, denom_scales, sizes = self._gather(which)
         norms_t = torch.stack(torch._foreach_norm(grads))
         group_norms, coefs, start = [], [], 0
         for n in sizes:
@@ -87,7 +68,13 @@ class GroupAdam:
             for gn, n in zip(gnorms, sizes, strict=True):
                 coefs += [min(1.0, max_norm / (gn + 1e-6))] * n
             torch._foreach_mul_(grads, coefs)
-        self._adam(params, grads, m, v, step_sizes, denom_scales)
+        torch._foreach_lerp_(m, grads, 1.0 - self.b1)
+        torch._foreach_mul_(v, self.b2)
+        torch._foreach_addcmul_(v, grads, grads, 1.0 - self.b2)
+        denom = torch._foreach_sqrt(v)
+        torch._foreach_mul_(denom, denom_scales)
+        torch._foreach_add_(denom, self.eps)
+        torch._foreach_addcdiv_(params, m, denom, step_sizes)
         return gnorms
 
     def state_dict(self) -> dict:
@@ -103,3 +90,66 @@ class GroupAdam:
             for dg, sg in zip(dst, src, strict=True):
                 for d, s in zip(dg, sg, strict=True):
                     d.copy_(s)
+
+
+def flatten_parameters(params: Sequence[torch.nn.Parameter]) -> torch.Tensor:
+    """Move ``params`` into one contiguous buffer and make each a view of its slice.
+
+    The parameters stay ordinary leaf tensors for autograd and ``load_state_dict``; an
+    in-place update of the returned buffer updates all of them in one kernel, where a
+    per-tensor update costs one dispatch per tensor (CPU foreach kernels loop per tensor).
+    """
+    flat = torch.cat([p.detach().reshape(-1) for p in params])
+    offset = 0
+    for p in params:
+        n = p.numel()
+        p.data = flat[offset : offset + n].view_as(p)
+        offset += n
+    return flat
+
+
+class FlatAdam:
+    """torch's Adam (no weight decay, no amsgrad) on a flattened parameter buffer.
+
+    The step takes the gradients as a list (as ``torch.autograd.grad`` returns them) and
+    joins them into one flat tensor, so the whole update is six element-wise kernels however
+    many tensors the network has.
+    """
+
+    def __init__(
+        self,
+        flat: torch.Tensor,
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.flat = flat
+        self.lr = float(lr)
+        self.b1, self.b2 = betas
+        self.eps = float(eps)
+        self.steps = 0
+        self.exp_avg = torch.zeros_like(flat)
+        self.exp_avg_sq = torch.zeros_like(flat)
+
+    @torch.no_grad()
+    def step(self, grads: Sequence[torch.Tensor]) -> None:
+        g = torch.cat([x.reshape(-1) for x in grads]) if len(grads) > 1 else grads[0].reshape(-1)
+        self.steps += 1
+        bc1 = 1.0 - self.b1**self.steps
+        bc2 = 1.0 - self.b2**self.steps
+        self.exp_avg.lerp_(g, 1.0 - self.b1)
+        self.exp_avg_sq.mul_(self.b2).addcmul_(g, g, value=1.0 - self.b2)
+        denom = self.exp_avg_sq.sqrt().div_(math.sqrt(bc2)).add_(self.eps)
+        self.flat.addcdiv_(self.exp_avg, denom, value=-self.lr / bc1)
+
+    def state_dict(self) -> dict:
+        return {
+            "steps": self.steps,
+            "exp_avg": self.exp_avg.clone(),
+            "exp_avg_sq": self.exp_avg_sq.clone(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.steps = int(state["steps"])
+        self.exp_avg.copy_(state["exp_avg"])
+        self.exp_avg_sq.copy_(state["exp_avg_sq"])

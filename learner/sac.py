@@ -7,9 +7,10 @@ critics *after* their step; the Polyak update of the target critics comes last. 
 is only how it is computed: twin critics in one batched module, gradients by
 ``torch.autograd.grad`` for exactly the tensors that are stepped (the policy loss never
 computes critic weight gradients), the policy and temperature in one backward pass (the
-temperature loss does not depend on the policy's parameters), and one foreach Adam step per
-stage. The policy's noise comes from the updater's own torch generator, so a resumed run
-draws the noise the uninterrupted one would have.
+temperature loss does not depend on the policy's parameters), and each network's parameters
+in one flat buffer, so that its Adam step and the Polyak update are a handful of kernels.
+The policy's noise comes from the updater's own torch generator, so a resumed run draws the
+noise the uninterrupted one would have.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ppor.learner.optim import GroupAdam
+from ppor.learner.optim import FlatAdam, flatten_parameters
 from ppor.learner.sac_losses import (
     critic_loss,
     policy_loss,
@@ -33,18 +34,10 @@ from ppor.replaymath.uniform import TransitionBatch, UniformReplay
 
 # The diagnostics one update accumulates, in this order (progress.csv names).
 STAT_NAMES = ("value_loss", "policy_loss", "alpha_loss", "alpha", "entropy", "q_mean")
-CRITIC, ACTOR, TEMPERATURE = 0, 1, 2  # GroupAdam groups
 
 
 def _t(x: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
-
-
-def _set_grads(params: list[torch.Tensor], loss: torch.Tensor) -> None:
-    """``params``' gradients of ``loss``, and only theirs: no other tensor's gradient is
-    computed or accumulated, so no zero_grad is needed."""
-    for p, g in zip(params, torch.autograd.grad(loss, params), strict=True):
-        p.grad = g
 
 
 class SACUpdater:
@@ -56,12 +49,11 @@ class SACUpdater:
         self.target_entropy = cfg.target_entropy_for(agent.act_dim)
         self.critic_params = list(agent.critic.parameters())
         self.actor_params = list(agent.actor.parameters())
-        self.target_params = list(agent.critic_target.parameters())
-        self.opt = GroupAdam(
-            [self.critic_params, self.actor_params, [agent.log_alpha]], cfg.lr, eps=cfg.adam_eps
-        )
-        self._policy_inputs = self.actor_params + ([agent.log_alpha] if cfg.alpha_auto else [])
-        self._policy_groups = [ACTOR, TEMPERATURE] if cfg.alpha_auto else [ACTOR]
+        self.critic_flat = flatten_parameters(self.critic_params)
+        self.target_flat = flatten_parameters(list(agent.critic_target.parameters()))
+        self.critic_opt = FlatAdam(self.critic_flat, cfg.lr, eps=cfg.adam_eps)
+        self.actor_opt = FlatAdam(flatten_parameters(self.actor_params), cfg.lr, eps=cfg.adam_eps)
+        self.alpha_opt = FlatAdam(flatten_parameters([agent.log_alpha]), cfg.lr, eps=cfg.adam_eps)
         self.gen = torch.Generator().manual_seed(seed)
         self.updates = 0
         self._stat_sum = torch.zeros(len(STAT_NAMES))
@@ -81,24 +73,25 @@ class SACUpdater:
             next_q = agent.critic_target(next_obs, a_next)
             target = soft_bellman_target(rewards, terminated, next_q, logp_next, alpha, cfg.gamma)
 
+        # Gradients by autograd.grad of exactly the tensors each step updates: nothing else
+        # is computed or accumulated, so there is no zero_grad.
         q = agent.critic(obs, actions)
         loss_q = critic_loss(q, target)
-        _set_grads(self.critic_params, loss_q)
-        self.opt.step([CRITIC])
+        self.critic_opt.step(torch.autograd.grad(loss_q, self.critic_params))
 
         loss_pi = policy_loss(agent.critic(obs, a_pi), logp_pi, alpha)
         if cfg.alpha_auto:
             loss_alpha = temperature_loss(agent.log_alpha, logp_pi, self.target_entropy)
-            total = loss_pi + loss_alpha
+            grads = torch.autograd.grad(loss_pi + loss_alpha, [*self.actor_params, agent.log_alpha])
+            self.actor_opt.step(grads[:-1])
+            self.alpha_opt.step(grads[-1:])
         else:
             loss_alpha = torch.zeros(())
-            total = loss_pi
-        _set_grads(self._policy_inputs, total)
-        self.opt.step(self._policy_groups)
+            self.actor_opt.step(torch.autograd.grad(loss_pi, self.actor_params))
 
         self.updates += 1
         if self.updates % cfg.target_update_interval == 0:
-            polyak_update(self.target_params, self.critic_params, cfg.tau)
+            polyak_update([self.target_flat], [self.critic_flat], cfg.tau)
         with torch.no_grad():
             self._stat_sum += torch.stack(
                 [loss_q, loss_pi, loss_alpha, alpha, -logp_pi.mean(), q.mean()]
@@ -114,10 +107,17 @@ class SACUpdater:
         return dict(zip(STAT_NAMES, values, strict=True))
 
     def state_dict(self) -> dict[str, Any]:
-        return {"opt": self.opt.state_dict(), "gen": self.gen.get_state(), "updates": self.updates}
+        return {
+            "critic_opt": self.critic_opt.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "alpha_opt": self.alpha_opt.state_dict(),
+            "gen": self.gen.get_state(),
+            "updates": self.updates,
+        }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self.opt.load_state_dict(state["opt"])
+        for name in ("critic_opt", "actor_opt", "alpha_opt"):
+            getattr(self, name).load_state_dict(state[name])
         self.gen.set_state(state["gen"])
         self.updates = int(state["updates"])
 
