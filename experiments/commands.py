@@ -21,7 +21,8 @@ def experiment(
     env: str = typer.Option("fetchreach-dense", help="env of every run"),
     variants: str = typer.Option(
         "ppo10,ppo30,replay",
-        help="comma list of ppo10, ppo30, replay, or LABEL=BASE FLAGS (extra train flags)",
+        help="comma list of ppo10, ppo30, replay, sac, sb3-ppo, sb3-sac, or LABEL=BASE FLAGS "
+        "(extra train flags)",
     ),
     seeds: str = typer.Option("0,1,2", help="comma list of seeds"),
     steps: int = typer.Option(150_000, min=1, help="transitions per run"),

@@ -24,6 +24,7 @@ VARIANT_PRESETS = {
     "ppo9": "ppo9",
     "replay": "replay",
     "replay-literal": "replay-literal",
+    "sac": "sac",  # ppor's SAC (ur5-sac, fetch-sac), beside the sb3-sac peer
 }
 BASES = (*VARIANT_PRESETS, *PEERS)
 
@@ -57,6 +58,9 @@ class RunPlan:
 
     @property
     def algo(self) -> str:
+        """The ``ppor train --variant`` of this run's base."""
+        if self.variant.base == "sac":
+            return "sac"
         return "replay" if self.variant.base.startswith("replay") else "ppo"
 
 

@@ -20,25 +20,26 @@ from torch import nn
 
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SB3 SAC's clamp of the policy's log-std
 _LOG_2PI = math.log(2.0 * math.pi)
-_LOG_2 = math.log(2.0)
 
 
-def tanh_log_det(u: torch.Tensor) -> torch.Tensor:
-    """log(1 − tanh(u)²) per element, in the overflow-free form 2·(log 2 − u − softplus(−2u)).
+SQUASH_EPS = 1e-6  # SB3's epsilon in log(1 − tanh(u)² + ε)
 
-    SB3 writes log(1 − tanh(u)² + 1e-6); the two agree to 1e-5 until |u| > 5, where the
-    epsilon form flattens at log(1e-6) and this one keeps the exact value.
-    """
-    return 2.0 * (_LOG_2 - u - nn.functional.softplus(-2.0 * u))
+
+def squash_correction(a: torch.Tensor) -> torch.Tensor:
+    """log(1 − a² + ε) per element for a = tanh(u): the log of the tanh Jacobian, as SB3 writes
+    it (the reference implementation). The epsilon bounds the penalty on a saturated action at
+    log ε (in float32 tanh(u) is exactly ±1 beyond |u| ≈ 9), where the exact log(1 − tanh²u)
+    keeps growing with |u|; they agree to 1e-4 for |u| < 3."""
+    return torch.log(1.0 - a.square() + SQUASH_EPS)
 
 
 def squashed_gaussian_log_prob(
-    eps: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor
+    eps: torch.Tensor, log_std: torch.Tensor, a: torch.Tensor
 ) -> torch.Tensor:
-    """log π(tanh(u)|s) for u = μ + σ·ε: the Gaussian's log-density of u minus the log of the
-    tanh Jacobian, summed over action dimensions (change of variables a = tanh(u))."""
+    """log π(a|s) for a = tanh(μ + σ·ε): the Gaussian's log-density of u = μ + σ·ε minus the
+    log of the tanh Jacobian, summed over action dimensions (change of variables a = tanh(u))."""
     gauss = -0.5 * eps.square() - log_std - 0.5 * _LOG_2PI
-    return (gauss - tanh_log_det(u)).sum(-1)
+    return (gauss - squash_correction(a)).sum(-1)
 
 
 def _default_linear_init(weight: torch.Tensor, bias: torch.Tensor, fan_in: int) -> None:
@@ -72,8 +73,8 @@ class SquashedGaussianActor(nn.Module):
     def sample(self, obs: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Reparameterised (a, log π(a|s)) with standard-normal ``noise``: gradients reach θ."""
         mu, log_std = self.dist(obs)
-        u = mu + log_std.exp() * noise
-        return torch.tanh(u), squashed_gaussian_log_prob(noise, log_std, u)
+        a = torch.tanh(mu + log_std.exp() * noise)
+        return a, squashed_gaussian_log_prob(noise, log_std, a)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The deterministic action tanh(μ(s))."""
