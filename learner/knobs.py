@@ -57,7 +57,8 @@ class Knob:
     def parse(self, value: Any) -> Any:
         if self.kind == "ints":
             try:
-                sizes = tuple(int(x) for x in str(value).split(",") if x.strip())
+                parts = str(value).replace("x", ",").split(",")
+                sizes = tuple(int(x) for x in parts if x.strip())
             except ValueError:
                 sizes = ()
             if not sizes or min(sizes) < 1:
@@ -121,7 +122,7 @@ SAC_KNOBS: tuple[Knob, ...] = (
     Knob("alpha_init", "float", "sac: initial entropy temperature α"),
     Knob("alpha_auto", "bool", "sac: tune α to the target entropy (off: α fixed)"),
     Knob("target_entropy", "float|auto", "sac: target entropy, or auto (−act_dim)", positive=False),
-    Knob("hidden", "ints", "sac: hidden sizes of the actor and of each critic, e.g. 256,256"),
+    Knob("hidden", "ints", "sac: hidden sizes of the actor and each critic: 256,256 or 256x256"),
 )
 # SACConfig fields that PPO knobs set (the discount is the recompute's γ for PPO).
 _SAC_SHARED = ("lr", "batch_size", "minibatch_size", "buffer_size", "adam_eps", "gamma")

@@ -19,7 +19,7 @@ def test_sac_variant_runs_end_to_end_with_its_flags(tmp_path) -> None:
     out = tmp_path / "exp"
     cmd = [
         sys.executable, "-m", "ppor.cli", "experiment", "--env", "ur5-sim", "--variants",
-        "sac-small=sac --hidden 32,32 --batch-size 200", "--seeds", "0", "--steps", "400",
+        "sac-small=sac --hidden 32x32 --batch-size 200", "--seeds", "0", "--steps", "400",
         "--out", str(out), "--at", "400",
     ]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
