@@ -92,20 +92,21 @@ def load_run(folder: Path) -> LoadedRun:
     if not isinstance(config, dict):
         config = state.get("config")
     if not isinstance(config, dict):
-        raise PporError(f"neither {cfg_path} nor {ckpt_path} holds the run's PPO config")
+        raise PporError(f"neither {cfg_path} nor {ckpt_path} holds the run's config")
     return LoadedRun(folder, env, config, state["agent"], ckpt_path)
 
 
-def build_agent(run: LoadedRun, obs_dim: int, act_dim: int) -> Any:
-    """The run's Agent with its saved weights (observation normaliser included)."""
-    from ppor.learner.presets import PPOConfig
+def build_agent(run: LoadedRun, obs_dim: int, act_dim: int, action_space: Any = None) -> Any:
+    """The run's Agent with its saved weights (observation normaliser included); for a SAC
+    run, its actor scaled to ``action_space`` (the env's Box)."""
+    from ppor.learner.trainer import config_from_dict
 
     try:
-        cfg = PPOConfig.from_dict(run.config)
+        cfg = config_from_dict(run.config)
     except PporError:
         raise
     except Exception as exc:  # a config written by another version
-        raise PporError(f"cannot read the PPO config of {run.folder}: {exc}") from None
+        raise PporError(f"cannot read the config of {run.folder}: {exc}") from None
     agent = cfg.build_agent(obs_dim, act_dim)
     try:
         agent.load_state_dict(run.agent_state)
@@ -116,6 +117,10 @@ def build_agent(run: LoadedRun, obs_dim: int, act_dim: int) -> Any:
             f"(obs {obs_dim}, act {act_dim}): {first}"
         ) from None
     agent.eval()
+    if cfg.variant == "sac":
+        from ppor.policy.sac_networks import ActionScale, ScaledActor
+
+        return ScaledActor(agent, ActionScale(action_space.low, action_space.high))
     return agent
 
 
@@ -386,7 +391,9 @@ def evaluate(
     writer: VideoWriter | None = None
     t_start = time.perf_counter()
     try:
-        agent = build_agent(run, env.observation_space.shape[0], env.action_space.shape[0])
+        agent = build_agent(
+            run, env.observation_space.shape[0], env.action_space.shape[0], env.action_space
+        )
         if video is not None:
             writer = VideoWriter(video, env.metadata.get("render_fps") or 25)
         low = env.action_space.low.astype(np.float32)

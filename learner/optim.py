@@ -112,8 +112,10 @@ class FlatAdam:
     """torch's Adam (no weight decay, no amsgrad) on a flattened parameter buffer.
 
     The step takes the gradients as a list (as ``torch.autograd.grad`` returns them) and
-    joins them into one flat tensor, so the whole update is six element-wise kernels however
-    many tensors the network has.
+    joins them into one flat tensor, then runs torch's fused CPU Adam kernel (one pass over
+    the buffer; the arithmetic of ``torch.optim.Adam(fused=True)`` without its per-call
+    bookkeeping), or, where a torch build lacks it, the same update in six element-wise
+    kernels (``fused=False``).
     """
 
     def __init__(
@@ -122,21 +124,35 @@ class FlatAdam:
         lr: float,
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
+        fused: bool | None = None,
     ) -> None:
         self.flat = flat
         self.lr = float(lr)
         self.b1, self.b2 = betas
         self.eps = float(eps)
-        self.steps = 0
+        self.fused = hasattr(torch, "_fused_adam_") if fused is None else bool(fused)
+        self._step = torch.zeros((), dtype=torch.float32)  # the fused kernel reads it
         self.exp_avg = torch.zeros_like(flat)
         self.exp_avg_sq = torch.zeros_like(flat)
+
+    @property
+    def steps(self) -> int:
+        return int(self._step)
 
     @torch.no_grad()
     def step(self, grads: Sequence[torch.Tensor]) -> None:
         g = torch.cat([x.reshape(-1) for x in grads]) if len(grads) > 1 else grads[0].reshape(-1)
-        self.steps += 1
-        bc1 = 1.0 - self.b1**self.steps
-        bc2 = 1.0 - self.b2**self.steps
+        self._step += 1
+        if self.fused:
+            torch._fused_adam_(
+                [self.flat], [g], [self.exp_avg], [self.exp_avg_sq], [], [self._step],
+                lr=self.lr, beta1=self.b1, beta2=self.b2, weight_decay=0.0, eps=self.eps,
+                amsgrad=False, maximize=False,
+            )  # fmt: skip
+            return
+        t = self.steps
+        bc1 = 1.0 - self.b1**t
+        bc2 = 1.0 - self.b2**t
         self.exp_avg.lerp_(g, 1.0 - self.b1)
         self.exp_avg_sq.mul_(self.b2).addcmul_(g, g, value=1.0 - self.b2)
         denom = self.exp_avg_sq.sqrt().div_(math.sqrt(bc2)).add_(self.eps)
@@ -150,6 +166,6 @@ class FlatAdam:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        self.steps = int(state["steps"])
+        self._step.fill_(int(state["steps"]))
         self.exp_avg.copy_(state["exp_avg"])
         self.exp_avg_sq.copy_(state["exp_avg_sq"])

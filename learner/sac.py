@@ -68,7 +68,7 @@ class SACUpdater:
         alpha = agent.log_alpha.detach().exp()
 
         a_pi, logp_pi = agent.actor.sample(obs, noise[0])
-        with torch.no_grad():
+        with torch.inference_mode():
             a_next, logp_next = agent.actor.sample(next_obs, noise[1])
             next_q = agent.critic_target(next_obs, a_next)
             target = soft_bellman_target(rewards, terminated, next_q, logp_next, alpha, cfg.gamma)

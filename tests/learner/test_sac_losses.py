@@ -258,3 +258,27 @@ def test_update_equals_sb3s_recipe_with_torch_adam() -> None:
             for w, b, lin in zip(mine.weights, mine.biases, lins, strict=True):
                 assert close(w[i].detach(), lin.weight.detach().t())
                 assert close(b[i, 0].detach(), lin.bias.detach())
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_flat_adam_is_torch_adam_on_the_flat_buffer(fused: bool) -> None:
+    from ppor.learner.optim import FlatAdam, flatten_parameters
+
+    torch.manual_seed(0)
+    net = nn.Sequential(nn.Linear(3, 4), nn.Linear(4, 2))
+    ref = copy.deepcopy(net)
+    params = list(net.parameters())
+    opt = FlatAdam(flatten_parameters(params), lr=1e-2, fused=fused)
+    ref_opt = torch.optim.Adam(ref.parameters(), lr=1e-2)
+    for _ in range(4):
+        x = torch.randn(5, 3)
+        opt.step(torch.autograd.grad(net(x).square().sum(), params))
+        ref_opt.zero_grad()
+        ref(x).square().sum().backward()
+        ref_opt.step()
+    for p, q in zip(net.parameters(), ref.parameters(), strict=True):
+        assert torch.allclose(p, q, atol=1e-6)
+    assert opt.steps == 4
+    again = FlatAdam(torch.zeros_like(opt.flat), lr=1e-2, fused=fused)
+    again.load_state_dict(opt.state_dict())
+    assert again.steps == 4 and torch.equal(again.exp_avg_sq, opt.exp_avg_sq)

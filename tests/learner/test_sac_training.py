@@ -83,6 +83,21 @@ def test_resume_restores_optimisers_targets_temperature_and_replay_exactly(tmp_p
     )
 
 
+def test_eval_acts_with_the_saved_actor_in_the_envs_bounds(tmp_path) -> None:
+    from ppor.experiments.evaluate import evaluate
+
+    out = tmp_path / "r"
+    trainer = SACTrainer(RunSpec(PENDULUM, 200, 0, str(out), _small(), "fetch-sac"))
+    trainer.run()
+    det = [evaluate(out, 2, deterministic=True, seed=3).returns for _ in range(2)]
+    assert det[0] == det[1] and all(np.isfinite(det[0]))
+    # the deterministic policy is the trained actor's tanh(μ), scaled to Pendulum's [-2, 2]
+    want = greedy_policy_return(PENDULUM, trainer.actor, 2, seed=3)
+    assert np.mean(det[0]) == pytest.approx(want, rel=1e-6)
+    sampled = evaluate(out, 2, deterministic=False, seed=3).returns
+    assert sampled != det[0]
+
+
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "ppor.cli", *args], capture_output=True, text=True, timeout=120
