@@ -26,7 +26,10 @@ class SACConfig:
     learning_starts: int = 100  # SB3: uniform random actions, and no update, before this
     train_freq: int = 1  # SB3: env steps between updates
     gradient_steps: int = 1  # SB3: gradient steps per update
-    target_update_interval: int = 1  # SB3: gradient steps between Polyak updates
+    # SB3: gradient steps between Polyak updates. ppor counts every update of the run; SB3
+    # 2.x counts within one train() call, so with gradient_steps=1 it updates every step
+    # whatever this is. Equal at the default, 1.
+    target_update_interval: int = 1
     alpha_init: float = 1.0  # SB3 ent_coef "auto": α starts at 1.0
     alpha_auto: bool = True  # SB3 ent_coef "auto": optimise log α; off: α stays alpha_init
     target_entropy: float | None = None  # SB3 "auto": −act_dim
