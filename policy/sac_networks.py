@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ppor.errors import PporError
+
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # SB3 SAC's clamp of the policy's log-std
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -157,7 +159,7 @@ class ActionScale:
         self.low = np.asarray(low, dtype=np.float32)
         self.high = np.asarray(high, dtype=np.float32)
         if not (np.all(np.isfinite(self.low)) and np.all(np.isfinite(self.high))):
-            raise ValueError("SAC needs a bounded action space")
+            raise PporError(f"SAC needs a bounded action space, not [{low}, {high}]")
         self.half = 0.5 * (self.high - self.low)
         self.mid = 0.5 * (self.high + self.low)
 

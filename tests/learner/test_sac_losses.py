@@ -12,6 +12,7 @@ import pytest
 import torch
 from torch import nn
 
+from ppor.errors import PporError
 from ppor.learner.sac import SACUpdater
 from ppor.learner.sac_losses import (
     critic_loss,
@@ -135,6 +136,8 @@ def test_action_scale_round_trips_and_maps_the_box() -> None:
     assert scale.to_env(np.array([-1.0, 1.0], np.float32)).tolist() == [-2.0, 1.0]
     a = np.array([0.3, -0.7], np.float32)
     assert np.allclose(scale.from_env(scale.to_env(a)), a, atol=1e-6)
+    with pytest.raises(PporError, match="bounded action space"):
+        ActionScale(np.array([-np.inf]), np.array([np.inf]))
 
 
 def test_uniform_replay_is_fifo_and_samples_only_stored_rows() -> None:
