@@ -240,8 +240,8 @@ def _sb3_sac(data: dict[str, np.ndarray], seed: int):
 def sac_command(repeats: int, peers: bool, json_out: bool, steps_per_repeat: int = 50) -> None:
     """Median time of one SAC gradient step (minibatch sampling included, as in SB3's
     ``train``), ours and SB3's, in blocks of ``steps_per_repeat`` steps taken alternately."""
-    from ppor.learner.sac import SACLearner
-    from ppor.learner.sac_presets import SACConfig
+    from ppor.learner.sac.presets import SACConfig
+    from ppor.learner.sac.updater import SACLearner
 
     cfg = SACConfig()
     torch.manual_seed(0)

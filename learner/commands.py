@@ -11,7 +11,7 @@ import typer
 from ppor.errors import PporError
 from ppor.learner.knobs import flag_of, with_train_knobs
 from ppor.learner.presets import PRESETS
-from ppor.learner.sac_presets import SAC_PRESETS
+from ppor.learner.sac.presets import SAC_PRESETS
 
 PRESET_HELP = "hyper-parameter preset: " + ", ".join([*PRESETS, *SAC_PRESETS])
 
@@ -37,7 +37,7 @@ def build_config(env: str, variant: str, preset: str | None, knobs: dict | None 
 def build_sac_config(env: str, preset: str | None, knobs: dict | None = None):
     """SAC's preset (explicit, or the env family's) plus the given knobs."""
     from ppor.learner.knobs import sac_overrides
-    from ppor.learner.sac_presets import default_sac_preset, get_sac_preset
+    from ppor.learner.sac.presets import default_sac_preset, get_sac_preset
 
     name = preset or default_sac_preset(env)
     cfg = get_sac_preset(name)
@@ -64,7 +64,7 @@ def make_trainer(spec, resume: bool = False):  # -> Trainer
     from ppor.learner.trainer import Trainer
 
     if spec.config.variant == "sac":
-        from ppor.learner.sac_trainer import SACTrainer
+        from ppor.learner.sac.trainer import SACTrainer
 
         return SACTrainer(spec, resume=resume)
     return Trainer(spec, resume=resume)

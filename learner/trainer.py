@@ -29,7 +29,7 @@ from ppor.learner.checkpoint import (
 )
 from ppor.learner.presets import PPOConfig
 from ppor.learner.progress import ProgressLog
-from ppor.learner.sac_presets import SACConfig
+from ppor.learner.sac.presets import SACConfig
 from ppor.learner.variants import Variant
 
 
@@ -80,9 +80,9 @@ ProgressFn = Callable[[int, dict[str, float]], None]
 class Trainer:
     """Owns the env, agent and variant of one run, and its run folder.
 
-    A learner family (PPO here, SAC in ``sac_trainer``) fills in ``_build``, ``_next_chunk``,
-    ``_iterate`` and its part of the checkpoint; the run folder, resume, counters and the
-    progress log are shared.
+    A learner family (PPO here, SAC in ``learner.sac.trainer``) fills in ``_build``,
+    ``_next_chunk``, ``_iterate`` and its part of the checkpoint; the run folder, resume,
+    counters and the progress log are shared.
     """
 
     CHECKPOINT = "checkpoint.pt"

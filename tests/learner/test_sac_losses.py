@@ -13,15 +13,15 @@ import torch
 from torch import nn
 
 from ppor.errors import PporError
-from ppor.learner.sac import SACUpdater
-from ppor.learner.sac_losses import (
+from ppor.learner.sac.losses import (
     critic_loss,
     policy_loss,
     polyak_update,
     soft_bellman_target,
     temperature_loss,
 )
-from ppor.learner.sac_presets import SACConfig
+from ppor.learner.sac.presets import SACConfig
+from ppor.learner.sac.updater import SACUpdater
 from ppor.policy.sac_networks import (
     SQUASH_EPS,
     ActionScale,

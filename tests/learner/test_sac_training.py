@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from ppor.learner.sac_presets import get_sac_preset
-from ppor.learner.sac_trainer import SACTrainer
+from ppor.learner.sac.presets import get_sac_preset
+from ppor.learner.sac.trainer import SACTrainer
 from ppor.learner.trainer import RunSpec, greedy_policy_return, random_policy_return
 
 PENDULUM = "gym:Pendulum-v1"  # 200-step episodes, truncated; actions in [-2, 2]

@@ -21,14 +21,14 @@ import numpy as np
 import torch
 
 from ppor.learner.optim import FlatAdam, flatten_parameters
-from ppor.learner.sac_losses import (
+from ppor.learner.sac.losses import (
     critic_loss,
     policy_loss,
     polyak_update,
     soft_bellman_target,
     temperature_loss,
 )
-from ppor.learner.sac_presets import SACConfig
+from ppor.learner.sac.presets import SACConfig
 from ppor.policy.sac_networks import SACAgent
 from ppor.replaymath.uniform import TransitionBatch, UniformReplay
 

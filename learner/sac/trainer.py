@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from ppor.envs.collector import Collector
-from ppor.learner.sac import SACLearner
+from ppor.learner.sac.updater import SACLearner
 from ppor.learner.trainer import Trainer
 from ppor.policy.sac_networks import ActionScale, ScaledActor
 
