@@ -125,7 +125,7 @@ def test_state_dependent_std_has_consistent_log_probs_and_entropy() -> None:
     np.testing.assert_allclose(logp_eval, lp.detach().numpy(), rtol=1e-5, atol=1e-5)
     a, logp_act = agent.act(obs[0], np.random.default_rng(3))
     lp0 = agent.pi.log_prob(x[:1], torch.from_numpy(a).unsqueeze(0))
-    assert logp_act == pytest.approx(float(lp0), abs=1e-4)
+    assert logp_act == pytest.approx(float(lp0.detach()), abs=1e-4)
 
 
 def test_value_clip_off_lets_the_value_move_where_clipping_holds_it() -> None:
@@ -168,7 +168,7 @@ def test_entropy_coefficient_raises_sigma_when_advantages_carry_no_signal() -> N
             mb = _minibatch(agent, 64, adv=0.0)
             mb.adv.zero_()
             up.step(mb, StatAccumulator(), value=False)
-        return float(agent.pi.log_std.mean())
+        return float(agent.pi.log_std.detach().mean())
 
     assert log_std_after(0.0) == pytest.approx(0.0, abs=1e-6)
     assert log_std_after(0.1) > 0.05
