@@ -63,7 +63,7 @@ def test_log_prob_matches_torch_distribution_and_act() -> None:
         ref_lp = ref.log_prob(torch.from_numpy(act)).sum(-1).numpy()
         ref_ent = float(ref.entropy().sum(-1)[0])
     np.testing.assert_allclose(logp, ref_lp, rtol=1e-5, atol=1e-5)
-    assert float(agent.pi.entropy()) == pytest.approx(ref_ent, rel=1e-6)
+    assert float(agent.pi.entropy().detach()) == pytest.approx(ref_ent, rel=1e-6)
     a, lp = agent.act(obs[0], np.random.default_rng(3))
     lp_eval, _ = agent.evaluate(obs[:1], a[None])
     assert lp == pytest.approx(float(lp_eval[0]), abs=1e-4)
