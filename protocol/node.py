@@ -1,7 +1,9 @@
 """What every service process shares: opening its Zenoh session, liveliness, periodic Stats.
 
-The service is a star: one hub session listens (``ppor run``'s parent, or whichever process
-is given ``--listen``), every other process connects to it in client mode.
+The service is a star: one hub session listens, every other process connects to it in
+client mode. The hub is a Zenoh router (``ppor hub``, or ``ppor run``'s parent), which
+relays between its clients so that any of them can start, stop and restart in any order;
+a process given ``--listen`` instead is a peer hub (the older set-up, still accepted).
 """
 
 from __future__ import annotations
@@ -28,16 +30,24 @@ def open_transport(
     every_s: float = 0.5,
     stop: threading.Event | None = None,
     what: str = "process",
+    router: bool = False,
 ) -> Transport:
     """A client of the hub (default tcp/127.0.0.1:7447), or the hub itself with ``listen``.
 
     While the hub is not up, a client retries every ``every_s`` for at most ``retry_s``
     seconds (None: until ``stop`` is set). A config file zenoh refuses fails at once.
+    ``router`` opens the hub itself in router mode (default listen: tcp/127.0.0.1:7447),
+    with a config file too, whose other settings stay as written.
     """
     listen = list(listen or [])
     connect = list(connect or [])
-    if config_file:
-        mode, lst, con = "peer", listen or None, connect or None
+    mode: str | None
+    if router:
+        mode = "router"
+        lst = listen or (None if config_file else [DEFAULT_ENDPOINT])
+        con = connect or (None if config_file else [])
+    elif config_file:
+        mode, lst, con = None, listen or None, connect or None
     elif listen:
         mode, lst, con = "peer", listen, connect
     else:
@@ -48,7 +58,7 @@ def open_transport(
         try:
             return ZenohTransport.open(lst, con, config_file, mode=mode)
         except TransportError as exc:
-            if config_file and "bad zenoh config" in str(exc):
+            if "bad zenoh config" in str(exc):
                 raise PporError(str(exc)) from None
             if "listener" in str(exc).lower():
                 # Our own endpoint cannot be bound: waiting will not help.

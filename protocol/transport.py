@@ -183,7 +183,7 @@ def make_config(
     connect: Sequence[str] | None = None,
     config_file: str | None = None,
     *,
-    mode: str = "peer",
+    mode: str | None = None,
 ) -> zenoh.Config:
     """The session config: safe loopback defaults, or the user's file untouched.
 
@@ -191,14 +191,20 @@ def make_config(
     listen on `listen` (default: `DEFAULT_ENDPOINT` when nothing is given to connect to,
     none otherwise), connect to `connect`. Never zenoh's own default, which listens on
     every interface and scouts by multicast. With `config_file` (routers, TLS, auth), only
-    endpoints given explicitly here are added on top of it.
+    endpoints given explicitly here are added on top of it, and `mode` only when given.
+
+    A router (`mode="router"`) must listen on explicit addresses: zenoh's router default,
+    and `0.0.0.0` or `[::]`, listen on every interface, so they are refused.
     """
-    if mode not in MODES:
+    if mode is not None and mode not in MODES:
         raise TransportError(f"zenoh mode {mode!r} must be one of {MODES}")
     try:
         if config_file is not None:
             cfg = zenoh.Config.from_file(config_file)
+            if mode is not None:
+                cfg.insert_json5("mode", json.dumps(mode))
         else:
+            mode = mode or "peer"
             cfg = zenoh.Config()
             cfg.insert_json5("mode", json.dumps(mode))
             cfg.insert_json5("scouting/multicast/enabled", "false")
@@ -214,7 +220,23 @@ def make_config(
     except zenoh.ZError as e:
         where = f" in {config_file}" if config_file else ""
         raise TransportError(f"bad zenoh config{where}: {zenoh_reason(e)}") from e
+    if mode == "router":
+        endpoints = listen_endpoints(cfg)
+        wild = [ep for ep in endpoints if re.search(r"/(0\.0\.0\.0|\[::\]):", ep)]
+        if not endpoints or wild:
+            where = f" in {config_file}" if config_file else ""
+            raise TransportError(
+                f"bad zenoh config{where}: a router must listen on explicit addresses, not "
+                f"{', '.join(wild) or 'zenoh defaults'} (every interface); set listen.endpoints"
+                " or pass --listen"
+            )
     return cfg
+
+
+def listen_endpoints(cfg: zenoh.Config) -> list[str]:
+    """The endpoints `cfg` listens on; [] where it leaves them to zenoh's per-mode default."""
+    value = json.loads(cfg.get_json("listen/endpoints"))
+    return [str(ep) for ep in value] if isinstance(value, list) else []
 
 
 def zenoh_reason(e: BaseException) -> str:
@@ -236,7 +258,7 @@ class ZenohTransport(Transport):
         connect: Sequence[str] | None = None,
         config_file: str | None = None,
         *,
-        mode: str = "peer",
+        mode: str | None = None,
     ) -> ZenohTransport:
         """Open a session (see `make_config` for the defaults); TransportError if it fails."""
         cfg = make_config(listen, connect, config_file, mode=mode)

@@ -1,4 +1,4 @@
-"""CLI registration of ``ppor status`` (the live console of a run)."""
+"""CLI registration of ``ppor status`` (the live console of a run) and ``ppor hub``."""
 
 from __future__ import annotations
 
@@ -28,6 +28,22 @@ def status(
         raise typer.Exit(code)
 
 
+def hub(
+    listen: list[str] = typer.Option(
+        [], "--listen", help="Endpoint to listen on (default tcp/127.0.0.1:7447); repeatable."
+    ),
+    zenoh_config: str | None = typer.Option(
+        None, "--zenoh-config", help="Zenoh config file (LAN endpoints, TLS, auth); mode router."
+    ),
+) -> None:
+    """Run the Zenoh router every process of a run connects to, until Ctrl-C: the replay
+    server, the learner and any number of actors then start and restart in any order."""
+    from ppor.service.hub import run_hub
+
+    raise typer.Exit(run_hub(listen, zenoh_config))
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``ppor status`` to ``app``."""
+    """Add ``ppor status`` and ``ppor hub`` to ``app``."""
     app.command(help="Live console of a run: every process's stats and liveness.")(status)
+    app.command(help="The Zenoh router of a run (fleet): every process connects to it.")(hub)
