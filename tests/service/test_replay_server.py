@@ -28,6 +28,7 @@ from ppor.protocol.messages import (
     SampleRequest,
 )
 from ppor.protocol.transport import InMemoryHub
+from ppor.replay.assembly import BatchAssembler
 from ppor.replay.server import ReplayServer, ReplayServerConfig
 from ppor.replaymath.recompute import RecomputeConfig, recompute, recompute_to_meta
 from ppor.replaymath.wire import derive_seg_end
@@ -35,7 +36,9 @@ from ppor.replaymath.wire import derive_seg_end
 RUN = "t"
 
 
-def chunks_from_env(n_chunks: int, rows: int, seed: int = 0) -> list[RolloutChunk]:
+def chunks_from_env(
+    n_chunks: int, rows: int, seed: int = 0, actor_id: str = "a0"
+) -> list[RolloutChunk]:
     """Real UR5-sim transitions from a random-init policy, cut into chunks like an actor."""
     env = make_env("ur5-sim", seed=seed)
     agent = Agent(8, 2)
@@ -51,7 +54,7 @@ def chunks_from_env(n_chunks: int, rows: int, seed: int = 0) -> list[RolloutChun
                 ep += 1
         out.append(
             RolloutChunk(
-                actor_id="a0", chunk_seq=seq, obs=b.obs, next_obs=b.next_obs, action=b.actions,
+                actor_id=actor_id, chunk_seq=seq, obs=b.obs, next_obs=b.next_obs, action=b.actions,
                 reward=b.rewards, terminated=b.terminated, truncated=b.truncated,
                 logp_mu=b.logp_mu, policy_version=b.policy_version, episode_id=eps,
             )
@@ -230,3 +233,52 @@ def test_seg_end_marks_actor_episode_and_gap_changes() -> None:
     ep = np.array([0, 0, 0, 0, 0, 0], np.int64)
     seg = derive_seg_end(obs, nxt, term, trunc, actor, ep)
     np.testing.assert_array_equal(seg, [False, False, True, True, False, True])
+
+
+def test_batches_of_many_actors_keep_each_rows_actor_and_never_chain_across_them() -> None:
+    """Two actors' chunks interleaved (30 rows each, cut mid-episode), and one stalled:
+    batches fill from whoever sends, every row keeps its actor, episode and weights version,
+    and every actor change ends a segment, even where obs happen to match."""
+    a = chunks_from_env(6, 30, seed=1, actor_id="a0")
+    b = chunks_from_env(6, 30, seed=2, actor_id="a1")
+    stalled = chunks_from_env(1, 30, seed=3, actor_id="a2")
+    # a1's first row made equal to a0's successor: only the actor tells them apart
+    b[0].obs[0] = a[0].next_obs[-1]
+    asm = BatchAssembler(batch_size=100)
+    sent = [stalled[0]] + [c for pair in zip(a, b, strict=True) for c in pair]
+    batches = [m for c in sent for m in asm.add(c)]
+    assert [len(m) for m in batches] == [100, 100, 100] and asm.pending_rows == 90
+    enc, rx = Encoder(RUN, "replay/r"), Receiver(OnPolicyBatch, run=RUN)
+    rows: dict[str, list] = {"a0": [], "a1": [], "a2": []}
+    for m in batches:
+        m = rx.receive(enc.encode(m)).msg  # as the learner gets it
+        names = [m.actors[i] for i in m.actor_index]
+        assert set(m.actors) == set(names)  # only this batch's actors are listed
+        for t, name in enumerate(names):
+            rows[name].append((m.obs[t], m.policy_version[t], m.episode_id[t]))
+        seg = derive_seg_end(
+            m.obs, m.next_obs, m.terminated, m.truncated, m.actor_index, m.episode_id
+        )
+        switch = np.flatnonzero(np.diff(m.actor_index) != 0)
+        assert len(switch) > 0 and seg[switch].all()
+    # every row of the sent chunks, in its actor's order, exactly once (up to the cut)
+    for name, chunks in (("a0", a), ("a1", b), ("a2", stalled)):
+        want = np.concatenate([c.obs for c in chunks])[: len(rows[name])]
+        np.testing.assert_array_equal(np.array([r[0] for r in rows[name]]), want)
+        ver = np.concatenate([c.policy_version for c in chunks])[: len(rows[name])]
+        np.testing.assert_array_equal([r[1] for r in rows[name]], ver)
+    assert len(rows["a2"]) == 30 and len(rows["a0"]) + len(rows["a1"]) == 270
+
+
+def test_a_batch_lists_its_own_actors_however_many_came_and_went() -> None:
+    """Actors that restart with fresh default ids (sim-<pid>) must not pile up in every
+    batch's actors list until the message limit refuses all batches."""
+    one = chunks_from_env(1, 10, seed=4)[0]
+    asm = BatchAssembler(batch_size=20)
+    out = []
+    for i in range(1100):
+        c = dataclasses.replace(one, actor_id=f"sim-{i}")
+        out += asm.add(c)
+    assert len(out) == 550
+    last = Receiver(OnPolicyBatch, run=RUN).receive(Encoder(RUN, "replay/r").encode(out[-1]))
+    assert last is not None and last.msg.actors == ["sim-1098", "sim-1099"]
