@@ -156,17 +156,22 @@ def run(
     clock: str = typer.Option("realtime", help="realtime (paced like the robot) or fast"),
     out: Path = typer.Option(Path("runs/main"), help="run folder (log, checkpoints, logs/)"),
     lockstep: bool = typer.Option(False, help="actor waits for each iteration's weights"),
-    port: int = typer.Option(7447, help="loopback port of the Zenoh hub"),
+    port: int = typer.Option(7447, help="loopback port of the Zenoh hub (a router)"),
+    actors: int = typer.Option(
+        1, min=1, help="simulated actors a0..a{N-1}, seeds seed..seed+N-1 (lockstep: B/N each)"
+    ),
     status: bool = typer.Option(True, "--status/--no-status", help="live status console"),
 ) -> None:
-    """The main job: replay server, learner and actor as processes, with the live status."""
+    """The main job: replay server, learner and N actors as processes, with the live status."""
     from ppor.learner.commands import build_config
     from ppor.service.run import ServicePlan, run_service
 
     if clock not in ("realtime", "fast"):
         raise PporError(f"unknown clock {clock!r} (choose realtime or fast)")
     _, cfg = build_config(env, variant, preset)
-    plan = ServicePlan(env, variant, preset, steps, seed, clock, out, lockstep, port)
+    plan = ServicePlan(env, variant, preset, steps, seed, clock, out, lockstep, port, actors=actors)
+    if lockstep:
+        plan.lockstep_batch(cfg.batch_size)  # refused here, before anything starts
     raise typer.Exit(run_service(plan, cfg.batch_size, show_status=status))
 
 

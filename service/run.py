@@ -1,10 +1,18 @@
 """``ppor run``: the whole service on this machine, with the live status console.
 
-The parent is the Zenoh hub (loopback only) and the status console; the replay server, the
-learner and the actor are child processes in their own sessions, so a Ctrl-C in the
-terminal reaches only the parent, which then stops them in a safe order: the actor first
-(the arm stops, its unacknowledged chunks are flushed), then the learner (its last
-completed iteration is checkpointed) and the replay server (its log is closed).
+The parent is the Zenoh hub, a router on loopback only (as ``ppor hub``), and the status
+console; the replay server, the learner and N simulated actors (``--actors``; ids
+``a0``..``a{N-1}``, seeds ``seed``..``seed+N-1``) are child processes in their own
+sessions, so a Ctrl-C in the terminal reaches only the parent, which then stops them in a
+safe order: every actor first (each arm stops, its unacknowledged chunks are flushed), then
+the learner (its last completed iteration is checkpointed) and the replay server (its log
+is closed). Any other ``ppor actor`` may join the run through the same router.
+
+Lockstep with N actors: the learner's batch is B rows from all actors together, so each
+actor waits for the next iteration's weights after B/N steps (B must divide by N). Then
+every batch holds exactly one block of B/N rows per actor, all acted by the same weights,
+as in a one-actor lockstep run, and the run compares with ``ppor train`` at equal
+transitions. A lockstep actor that dies stalls the others: the next batch never fills.
 """
 
 from __future__ import annotations
@@ -36,6 +44,7 @@ class ServicePlan:
     out: Path = Path("runs/service")
     lockstep: bool = False
     port: int = 7447
+    actors: int = 1
     run: str = ""
     batch_size: int | None = None  # None: the preset's
     extra_learner: list[str] = field(default_factory=list)
@@ -51,6 +60,25 @@ class ServicePlan:
     @property
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
+
+    @property
+    def actor_ids(self) -> list[str]:
+        """``a0``..``a{N-1}``."""
+        return [f"a{i}" for i in range(self.actors)]
+
+    def actor_name(self, actor_id: str) -> str:
+        """The process name (log file, exit codes) of one actor: ``actor`` when it is the
+        only one, as before fleets, else ``actor-<id>``."""
+        return "actor" if self.actors == 1 else f"actor-{actor_id}"
+
+    def lockstep_batch(self, batch_size: int) -> int:
+        """Steps each actor makes per iteration in lockstep: its share of the batch."""
+        if batch_size % self.actors:
+            raise PporError(
+                f"--lockstep with {self.actors} actors needs a batch size divisible by "
+                f"{self.actors}, not {batch_size}: each actor acts batch/N steps per iteration"
+            )
+        return batch_size // self.actors
 
 
 def _die_with_parent() -> None:
@@ -69,7 +97,8 @@ def _cmd(*args: str) -> list[str]:
 
 
 def child_commands(plan: ServicePlan, batch_size: int) -> dict[str, list[str]]:
-    """The three processes' command lines (what a user would type on separate machines)."""
+    """Every process's command line (what a user would type on separate machines): the
+    replay server, the learner and each actor, by process name."""
     bus = ["--run", plan.run, "--connect", plan.endpoint]
     preset = ["--preset", plan.preset] if plan.preset else []
     algo = ["--env", plan.env, "--variant", plan.variant, *preset]
@@ -81,18 +110,19 @@ def child_commands(plan: ServicePlan, batch_size: int) -> dict[str, list[str]]:
     ]  # fmt: skip
     if (plan.out / "learner.pt").exists():
         learner.append("--resume")
-    actor = [
-        "actor", "--robot", "sim", "--env", plan.env, "--clock", plan.clock,
-        "--seed", str(plan.seed), "--actor-id", "a0", "--run-dir", str(plan.out), *bus,
-    ]  # fmt: skip
-    if plan.lockstep:
-        actor += ["--lockstep-batch", str(plan.batch_size or batch_size)]
-    actor += plan.extra_actor
-    return {
+    cmds = {
         "replay": _cmd("replay", *algo, "--run-dir", str(plan.out), *bus),
         "learner": _cmd(*learner),
-        "actor": _cmd(*actor),
     }
+    for i, aid in enumerate(plan.actor_ids):
+        actor = [
+            "actor", "--robot", "sim", "--env", plan.env, "--clock", plan.clock,
+            "--seed", str(plan.seed + i), "--actor-id", aid, "--run-dir", str(plan.out), *bus,
+        ]  # fmt: skip
+        if plan.lockstep:
+            actor += ["--lockstep-batch", str(plan.lockstep_batch(plan.batch_size or batch_size))]
+        cmds[plan.actor_name(aid)] = _cmd(*actor, *plan.extra_actor)
+    return cmds
 
 
 class Service:
@@ -100,21 +130,29 @@ class Service:
 
     def __init__(self, plan: ServicePlan, batch_size: int, start: bool = True) -> None:
         self.plan = plan
+        self.batch_size = batch_size
+        self.commands = child_commands(plan, batch_size)  # refuses a bad --lockstep first
         claim_run_folder(plan.out, plan.run)
         (plan.out / "logs").mkdir(exist_ok=True)
         try:
-            self.hub: Transport = ZenohTransport.open(listen=[plan.endpoint], mode="peer")
+            # A router, so the children (clients) reach one another through it and any of
+            # them, or an actor from elsewhere, can (re)start at any time.
+            self.hub: Transport = ZenohTransport.open(listen=[plan.endpoint], mode="router")
         except Exception as exc:
             raise PporError(f"cannot listen on {plan.endpoint} (busy? try --port): {exc}") from None
         self.encoder = Encoder(plan.run, "run/supervisor")
         self.procs: dict[str, subprocess.Popen] = {}
-        self.batch_size = batch_size
         if start:
-            for role in ("replay", "learner", "actor"):
-                self.start(role)
+            for name in self.commands:
+                self.start(name)
+
+    @property
+    def actor_names(self) -> list[str]:
+        """The process names of this run's actors (``actor``, or ``actor-a0``, ...)."""
+        return [self.plan.actor_name(a) for a in self.plan.actor_ids]
 
     def start(self, role: str) -> subprocess.Popen:
-        """(Re)start one process; a learner with a checkpoint resumes from it."""
+        """(Re)start one process by name; a learner with a checkpoint resumes from it."""
         cmd = child_commands(self.plan, self.batch_size)[role]
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
         with open(self.plan.out / "logs" / f"{role}.out", "ab") as log:
@@ -138,25 +176,41 @@ class Service:
     def exited(self) -> dict[str, int]:
         return {r: p.returncode for r, p in self.procs.items() if p.poll() is not None}
 
-    def stop_role(self, role: str, timeout: float) -> int | None:
-        """Ask one process to stop (Control over Zenoh, then SIGTERM, then SIGKILL)."""
-        p = self.procs[role]
-        if p.poll() is None:
-            msg = Control(command="stop")
-            self.hub.publish(keys.control(self.plan.run, role), self.encoder.encode(msg))
+    def _control_key(self, name: str) -> str:
+        if name in ("replay", "learner"):
+            return keys.control(self.plan.run, name)
+        aid = next(a for a in self.plan.actor_ids if self.plan.actor_name(a) == name)
+        return keys.control(self.plan.run, "actor", aid)  # ours only, not joined actors
+
+    def stop_roles(self, names: list[str], timeout: float) -> dict[str, int | None]:
+        """Ask processes to stop together (Control over Zenoh, then SIGTERM, then SIGKILL),
+        and wait for all of them."""
+        procs = {n: self.procs[n] for n in names if n in self.procs}
+        for name, p in procs.items():
+            if p.poll() is None:
+                msg = self.encoder.encode(Control(command="stop"))
+                self.hub.publish(self._control_key(name), msg, block=True)
+        deadline = time.monotonic() + timeout
+        for p in procs.values():
             try:
-                p.wait(timeout)
+                p.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 p.terminate()
-                try:
-                    p.wait(5.0)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait()
-        return p.returncode
+        for p in procs.values():
+            try:
+                p.wait(5.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        return {n: p.returncode for n, p in procs.items()}
+
+    def stop_role(self, role: str, timeout: float) -> int | None:
+        """Ask one process to stop (Control over Zenoh, then SIGTERM, then SIGKILL)."""
+        return self.stop_roles([role], timeout)[role]
 
     def stop_all(self) -> dict[str, int | None]:
-        codes = {"actor": self.stop_role("actor", 15.0)}
+        """Every actor first (together), then the learner, then the replay server."""
+        codes = self.stop_roles(self.actor_names, 15.0)
         codes["learner"] = self.stop_role("learner", 15.0)
         codes["replay"] = self.stop_role("replay", 15.0)
         self.hub.close()
@@ -177,7 +231,8 @@ def run_service(plan: ServicePlan, batch_size: int, show_status: bool = True) ->
     svc = Service(plan, batch_size)
     console.print(
         f"[bold]ppor run[/] run={plan.run} env={plan.env} variant={plan.variant} "
-        f"clock={plan.clock} steps={plan.steps} hub={plan.endpoint} -> {plan.out}"
+        f"clock={plan.clock} steps={plan.steps} actors={plan.actors} hub={plan.endpoint} "
+        f"(router) -> {plan.out}"
     )
     board = None
     live = None
@@ -190,20 +245,32 @@ def run_service(plan: ServicePlan, batch_size: int, show_status: bool = True) ->
             board = attach(svc.hub, plan.run)
             live = Live(render(board.snapshot()), console=console, refresh_per_second=2)
             live.start()
+        reported: set[str] = set()
         while True:
             done = svc.exited()
             if done.get("learner") == 0:  # finished its steps
                 break
-            if done:
-                role, code = next(iter(done.items()))
+            # One actor of a fleet may go; the run goes on while another acts.
+            actors_gone = [r for r in svc.actor_names if r in done]
+            fatal = {r: c for r, c in done.items() if r not in svc.actor_names}
+            if not fatal and len(actors_gone) == len(svc.actor_names):
+                fatal = {r: done[r] for r in actors_gone}
+            if fatal:
+                role, code = next(iter(fatal.items()))
                 console.print(f"[red]{role} exited with code {code}; stopping the service[/]")
                 console.print(f"[red]{role}: {last_error_line(plan.out, role)}[/]")
                 break
+            for role in set(actors_gone) - reported:
+                reported.add(role)
+                console.print(
+                    f"[yellow]{role} exited with code {done[role]}; the other actors go on: "
+                    f"{last_error_line(plan.out, role)}[/]"
+                )
             if live is not None:
                 live.update(render(board.snapshot()))
             time.sleep(0.5)
     except KeyboardInterrupt:
-        console.print("[yellow]Ctrl-C: stopping actor, learner and replay server...[/]")
+        console.print("[yellow]Ctrl-C: stopping the actors, learner and replay server...[/]")
     finally:
         # A second Ctrl-C (or `timeout`, which signals the process and then its group) must
         # not abort the orderly stop halfway and leave the children running.

@@ -2,62 +2,19 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import subprocess
 import sys
 import time
-from pathlib import Path
+
+from service_support import SMALL, StatsWatch, learner_rows, plan
 
 from ppor.learner.checkpoint import load_checkpoint
 from ppor.learner.trainer import greedy_policy_return, random_policy_return
 from ppor.policy.networks import Agent
-from ppor.protocol import keys
-from ppor.protocol.messages import Receiver, Stats
 from ppor.protocol.transport import free_port
 from ppor.replay.store import ChunkLog
 from ppor.service.run import Service, ServicePlan
-
-SMALL = ["--epochs", "3", "--off-epochs", "3", "--minibatch-size", "50"]
-
-
-class StatsWatch:
-    """The newest Stats of each role, as the status console sees them."""
-
-    def __init__(self, svc: Service) -> None:
-        self.latest: dict[str, dict] = {}
-        self._rx = Receiver(Stats, run=svc.plan.run)
-        self._sub = svc.hub.subscribe(keys.stats(svc.plan.run), self._on)
-
-    def _on(self, key: str, payload: bytes) -> None:
-        got = self._rx.receive(payload, key)
-        if got is not None:
-            self.latest[got.msg.role] = {**got.msg.values, "_version": got.msg.weights_version}
-
-    def get(self, role: str, key: str, default=None):
-        return self.latest.get(role, {}).get(key, default)
-
-    def wait(self, cond, timeout: float, what: str) -> None:
-        t0 = time.monotonic()
-        while not cond():
-            if time.monotonic() - t0 > timeout:
-                raise AssertionError(f"timed out waiting for {what}: {self.latest}")
-            time.sleep(0.2)
-
-    def close(self) -> None:
-        self._sub.close()
-
-
-def learner_rows(out: Path) -> list[dict]:
-    path = out / "progress.csv"
-    if not path.exists():
-        return []
-    with open(path) as fh:
-        return list(csv.DictReader(fh))
-
-
-def plan(tmp_path: Path, **kw) -> ServicePlan:
-    return ServicePlan(env="ur5-sim", out=tmp_path / "run", port=free_port(), **kw)
 
 
 def test_three_processes_learn_in_lockstep(tmp_path) -> None:
