@@ -9,6 +9,7 @@ import subprocess
 import sys
 import time
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +24,7 @@ from ppor.service.run import Service, child_commands
 from ppor.service.status import DEAD, LIVE, attach
 
 BATCH = 300
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def stored_batches(svc: Service, upto: int) -> list[OnPolicyBatch]:
@@ -56,7 +58,6 @@ def test_fleet_commands_have_distinct_ids_and_seeds_and_share_the_lockstep_batch
         child_commands(p, 1000)
 
 
-@pytest.mark.slow
 def test_two_actors_and_a_late_third_feed_one_learner(tmp_path) -> None:
     """Started in reverse order (actors, then learner, then replay server): the learner's
     batches hold rows of every actor, no segment crosses actors, and every acknowledged
@@ -110,6 +111,7 @@ def test_two_actors_and_a_late_third_feed_one_learner(tmp_path) -> None:
         assert sum(len(c) for c in chunks if c.actor_id == aid) == per_actor
 
 
+@pytest.mark.slow  # about 25 s
 def test_killing_one_actor_of_three_stalls_neither_the_learner_nor_the_others(tmp_path) -> None:
     """Paced like the robot (75 rows/s from three actors), so the kill lands mid-run."""
     p = plan(tmp_path, actors=3, clock="realtime", steps=10**6, batch_size=100, extra_learner=SMALL)
@@ -144,9 +146,13 @@ def test_killing_one_actor_of_three_stalls_neither_the_learner_nor_the_others(tm
 
 
 def test_ppor_hub_relays_between_clients_refuses_a_busy_port_and_stops_on_sigterm() -> None:
+    """The fleet router's config file, its LAN address overridden to loopback."""
     ep = loopback_endpoint(free_port())
     cmd = [sys.executable, "-m", "ppor.cli", "hub", "--listen", ep]
-    hub = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    router_file = ["--zenoh-config", str(ROOT / "config" / "zenoh-fleet-router.json5")]
+    hub = subprocess.Popen(
+        cmd + router_file, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
     a = b = None
     try:
         line = hub.stdout.readline()

@@ -32,6 +32,7 @@ CONFIG = Path(__file__).resolve().parents[2] / "config"
 HUB = CONFIG / "zenoh-hub.json5"
 LEARNER_HOST = CONFIG / "zenoh-learner-host.json5"
 ROBOT_HOST = CONFIG / "zenoh-robot-host.json5"
+FLEET_ROUTER = CONFIG / "zenoh-fleet-router.json5"
 SMALL = ["--batch-size", "400", "--minibatch-size", "50", "--epochs", "2", "--off-epochs", "1"]
 
 
@@ -40,7 +41,9 @@ def config(path: Path) -> dict:
     return {k: json.loads(cfg.get_json(k)) for k in ("mode", "listen", "connect", "scouting")}
 
 
-@pytest.mark.parametrize("path", [HUB, LEARNER_HOST, ROBOT_HOST], ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path", [HUB, LEARNER_HOST, ROBOT_HOST, FLEET_ROUTER], ids=lambda p: p.stem
+)
 def test_config_keeps_the_house_rules(path: Path) -> None:
     c = config(path)
     assert c["scouting"]["multicast"]["enabled"] is False
@@ -50,16 +53,18 @@ def test_config_keeps_the_house_rules(path: Path) -> None:
     for ep in endpoints:
         assert re.fullmatch(r"tcp/\d+\.\d+\.\d+\.\d+:\d+", ep), ep
         assert "0.0.0.0" not in ep, ep
-    if path == HUB:
-        assert c["mode"] == "peer" and c["connect"]["endpoints"] == []
+    if path in (HUB, FLEET_ROUTER):
+        assert c["mode"] == ("peer" if path == HUB else "router")
+        assert c["connect"]["endpoints"] == []
         assert "tcp/127.0.0.1:7447" in c["listen"]["endpoints"]
     else:
         assert c["mode"] == "client" and c["listen"]["endpoints"] == []
         assert len(c["connect"]["endpoints"]) == 1
 
 
-def test_clients_connect_to_endpoints_the_hub_listens_on() -> None:
-    hub = config(HUB)["listen"]["endpoints"]
+@pytest.mark.parametrize("hub_file", [HUB, FLEET_ROUTER], ids=lambda p: p.stem)
+def test_clients_connect_to_endpoints_the_hub_listens_on(hub_file: Path) -> None:
+    hub = config(hub_file)["listen"]["endpoints"]
     assert config(LEARNER_HOST)["connect"]["endpoints"][0] in hub
     assert config(ROBOT_HOST)["connect"]["endpoints"][0] in hub
     assert config(ROBOT_HOST)["connect"]["endpoints"][0] != "tcp/127.0.0.1:7447"
