@@ -9,10 +9,11 @@ hand work to your loop through a queue (`messages.Inbox.on_sample` does exactly 
 An exception raised by a callback is logged and swallowed: it never kills the transport.
 
 Topology (zenoh >= 1.9 with gossip and multicast scouting off): a peer does not relay
-between two other peers. Either one process listens and the others connect to it in
-`client` mode (a star; clients reconnect by themselves when the hub restarts, but cannot
-open while it is down), or every peer connects to every listener, or a `zenohd` router is
-named in `--zenoh-config`.
+between two other peers. Either one session listens in `router` mode and the others
+connect to it in `client` mode (`ppor hub`, `ppor run`: the router relays puts, queries
+and liveliness between its clients; clients reconnect by themselves when it restarts, but
+cannot open while it is down), or a peer listens for clients (the older star), or every
+peer connects to every listener.
 """
 
 from __future__ import annotations
