@@ -280,6 +280,28 @@ def test_user_config_file_is_not_overridden(tmp_path: Path) -> None:
         make_config(config_file=str(tmp_path / "missing.json5"))
 
 
+def test_a_router_listens_on_explicit_addresses_only(tmp_path: Path) -> None:
+    """`ppor hub`/`ppor run`: loopback by default; a file's mode becomes router, and a router
+    left to zenoh's default listen (every interface) or given a wildcard is refused."""
+    cfg = make_config(mode="router")
+    assert json.loads(cfg.get_json("mode")) == "router"
+    assert json.loads(cfg.get_json("listen/endpoints")) == [DEFAULT_ENDPOINT]
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+    f = tmp_path / "peer.json5"
+    f.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:7447"] } }\n')
+    assert json.loads(make_config(config_file=str(f), mode="router").get_json("mode")) == "router"
+    assert json.loads(make_config(config_file=str(f)).get_json("mode")) == "peer"
+    bare = tmp_path / "bare.json5"
+    bare.write_text("{ scouting: { multicast: { enabled: false } } }\n")
+    with pytest.raises(TransportError, match="every interface"):
+        make_config(config_file=str(bare), mode="router")
+    for wild in ("tcp/0.0.0.0:7447", "tcp/[::]:7447"):
+        with pytest.raises(TransportError, match="explicit addresses"):
+            make_config(listen=[wild], mode="router")
+    ok = make_config(listen=["tcp/127.0.0.1:7000"], config_file=str(bare), mode="router")
+    assert json.loads(ok.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7000"]
+
+
 def _our_listening_addresses() -> list[str]:
     """Local addresses of the TCP sockets this process listens on (from /proc)."""
     inodes = set()

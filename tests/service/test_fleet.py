@@ -111,6 +111,31 @@ def test_two_actors_and_a_late_third_feed_one_learner(tmp_path) -> None:
         assert sum(len(c) for c in chunks if c.actor_id == aid) == per_actor
 
 
+def test_lockstep_fleet_fills_each_batch_with_one_block_per_actor_on_one_policy(
+    tmp_path,
+) -> None:
+    """Two lockstep actors of batch/2 steps each: every batch is half a0, half a1, all acted
+    by the weights the learner published after the iteration before (policy lag 0)."""
+    p = plan(
+        tmp_path, actors=2, clock="fast", lockstep=True, steps=1000, batch_size=200,
+        extra_learner=SMALL,
+    )  # fmt: skip
+    svc = Service(p, 200)
+    try:
+        svc.procs["learner"].wait(timeout=90)
+        assert svc.procs["learner"].returncode == 0
+        batches = stored_batches(svc, 4)
+    finally:
+        codes = svc.stop_all()
+    assert set(codes.values()) == {0}
+    rows = learner_rows(p.out)
+    assert [int(r["steps"]) for r in rows] == [200, 400, 600, 800, 1000]
+    assert all(int(r["policy_lag"]) == 0 for r in rows)
+    for m in batches:
+        assert Counter(np.array(m.actors)[m.actor_index].tolist()) == {"a0": 100, "a1": 100}
+        assert len(set(m.policy_version.tolist())) == 1
+
+
 @pytest.mark.slow  # about 25 s
 def test_killing_one_actor_of_three_stalls_neither_the_learner_nor_the_others(tmp_path) -> None:
     """Paced like the robot (75 rows/s from three actors), so the kill lands mid-run."""
