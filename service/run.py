@@ -205,8 +205,9 @@ class Service:
         return {n: p.returncode for n, p in procs.items()}
 
     def stop_role(self, role: str, timeout: float) -> int | None:
-        """Ask one process to stop (Control over Zenoh, then SIGTERM, then SIGKILL)."""
-        return self.stop_roles([role], timeout)[role]
+        """Ask one process to stop (Control over Zenoh, then SIGTERM, then SIGKILL); None if
+        it was never started."""
+        return self.stop_roles([role], timeout).get(role)
 
     def stop_all(self) -> dict[str, int | None]:
         """Every actor first (together), then the learner, then the replay server."""
