@@ -77,6 +77,7 @@ class ServicePlan:
             raise PporError(
                 f"--lockstep with {self.actors} actors needs a batch size divisible by "
                 f"{self.actors}, not {batch_size}: each actor acts batch/N steps per iteration"
+                f" (choose --actors dividing {batch_size})"
             )
         return batch_size // self.actors
 
