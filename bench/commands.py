@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from ppor.bench.common import json_line
+from ppor.finite_json import json_line
 
 
 def bench_env(

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import json
-import math
 import os
 import shutil
 import statistics
@@ -13,10 +11,10 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
-from typing import Any
 
 import numpy as np
 
+from ppor.finite_json import json_line
 from ppor.replaymath.buffer import Batch
 
 
@@ -52,25 +50,6 @@ def time_median(fn: Callable[[], object], repeats: int, warmup: int = 1) -> tupl
         fn()
         samples.append(time.perf_counter() - t0)
     return statistics.median(samples), samples
-
-
-def finite_json(obj: Any) -> Any:
-    """``obj`` with every NaN or infinity replaced by None: JSON has no NaN, so a figure a
-    run could not measure is ``null``."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: finite_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [finite_json(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return finite_json(obj.item())
-    return obj
-
-
-def json_line(payload: dict) -> str:
-    """Exactly one line of valid JSON (``null`` for figures that are not numbers)."""
-    return json.dumps(finite_json(payload), sort_keys=True, allow_nan=False)
 
 
 @contextlib.contextmanager

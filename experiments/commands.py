@@ -76,12 +76,11 @@ def eval_(
     from ppor.experiments.evaluate import ensure_offscreen_gl
 
     ensure_offscreen_gl()  # before anything imports mujoco
-    import json
-
     from ppor.experiments.evaluate import evaluate
+    from ppor.finite_json import json_line
 
     res = evaluate(run, episodes, deterministic, seed, video, width, height, max_steps)
-    print(json.dumps(res.to_dict()) if json_out else res.summary())
+    print(json_line(res.to_dict()) if json_out else res.summary())
 
 
 def plot(

@@ -3,7 +3,6 @@ and mean ± std learning curves."""
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
 from pathlib import Path
@@ -12,6 +11,7 @@ import numpy as np
 
 from ppor.errors import PporError
 from ppor.experiments.runner import read_progress
+from ppor.finite_json import json_text
 
 
 def value_at(rows: list[dict[str, float]], key: str, step: float) -> float:
@@ -251,7 +251,7 @@ def write_report(
 ) -> tuple[dict, str]:  # fmt: skip
     table = summarise(out, variants, seeds, at, threshold, reference, steps)
     md = markdown(table, at)
-    (out / "results.json").write_text(json.dumps(table, indent=2) + "\n")
+    (out / "results.json").write_text(json_text(table) + "\n")
     (out / "results.md").write_text(md)
     plot(out, variants, seeds, steps, out / "curves.png")
     plot_runs(out, variants, seeds, steps, out / "runs.png")

@@ -11,9 +11,9 @@ import subprocess
 import sys
 import time
 
-from ppor.bench.common import json_line
 from ppor.bench.stalls import StallProbe, StealCounter, attribute, attribution_report
 from ppor.clock import RealtimeClock
+from ppor.finite_json import json_line
 
 MS = 1_000_000
 
