@@ -102,6 +102,27 @@ QUIET: dict[str, frozenset[str]] = {
             "env",
             "resent",
             "refused",
+            # the actor's bus and shared-memory bookkeeping (ppor bench service reports it)
+            "bus_pid",
+            "ring_chunks",
+            "ring_rows_waiting",
+            "rows_written",
+            "row_write_p50_us",
+            "row_write_p99_us",
+            "row_write_max_us",
+            "weights_copies",
+            "weights_copy_mean_ms",
+            "weights_copy_max_ms",
+            "weights_copy_last_ms",
+            "weights_generation",
+            "weights_build_ms",
+            "weights_arrival_latency_p50_ms",
+            "weights_arrival_latency_p99_ms",
+            "weights_arrival_latency_max_ms",
+            "stats_thread_ms_max",
+            "stats_thread_ms_mean",
+            "gc_collections",
+            "gc_pause_max_ms",
         }
     ),  # fmt: skip
 }
