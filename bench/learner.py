@@ -24,6 +24,26 @@ from ppor.learner.variants import Variant, off_policy_stage, on_policy_stage
 from ppor.policy.networks import Agent
 
 
+def versus_sb3(
+    rows: list[tuple[str, str]],
+    payload: dict,
+    ours_s: float,
+    sb3_s: list[float] | None,
+    peers: bool,
+    label: str,
+    digits: int,
+) -> None:
+    """Add SB3's median and the ratio ours / SB3 to a table and its JSON, or say why not."""
+    if sb3_s is None:
+        why = "not installed (pip install 'ppor[peers]')" if peers else "skipped (--no-peers)"
+        rows.append(("SB3", why))
+        return
+    theirs = float(np.median(sb3_s))
+    payload.update({"sb3_train_median_s": theirs, "ratio_ours_over_sb3": ours_s / theirs})
+    rows += [(label, f"{theirs * 1e3:.{digits}f} ms"),
+             ("ratio ours / SB3 (target ≤ 0.7)", f"{ours_s / theirs:.3f}")]  # fmt: skip
+
+
 def _sb3_trainer(batch, epochs: int, minibatch: int, seed: int):
     """An SB3 PPO with our network shape and its rollout buffer filled with ``batch``."""
     import gymnasium as gym
@@ -140,16 +160,8 @@ def command(
     rows = [
         (f"PPO iteration ({batch_size}/{minibatch}/{epochs} ep), ours", f"{ours * 1e3:.1f} ms"),
     ]
-    if sb3 is not None:
-        theirs = float(np.median(sb3_s))
-        payload.update({"sb3_train_median_s": theirs, "ratio_ours_over_sb3": ours / theirs})
-        rows += [
-            ("SB3 PPO.train(), same batch", f"{theirs * 1e3:.1f} ms"),
-            ("ratio ours / SB3 (target ≤ 0.7)", f"{ours / theirs:.3f}"),
-        ]
-    else:
-        why = "not installed (pip install 'ppor[peers]')" if peers else "skipped (--no-peers)"
-        rows.append(("SB3", why))
+    versus_sb3(rows, payload, ours, sb3_s if sb3 is not None else None, peers,
+               "SB3 PPO.train(), same batch", digits=1)  # fmt: skip
 
     if off_epochs:
         # Fill the buffer with batches of several policy ages, then time recompute + stage.
@@ -281,14 +293,6 @@ def sac_command(repeats: int, peers: bool, json_out: bool, steps_per_repeat: int
     rows = [
         (f"SAC gradient step (batch {cfg.minibatch_size}, 256x256), ours", f"{mine * 1e3:.2f} ms")
     ]
-    if sb3 is not None:
-        theirs = float(np.median(sb3_s))
-        payload.update({"sb3_train_median_s": theirs, "ratio_ours_over_sb3": mine / theirs})
-        rows += [
-            ("SB3 SAC.train(gradient_steps=1, batch_size=256)", f"{theirs * 1e3:.2f} ms"),
-            ("ratio ours / SB3 (target ≤ 0.7)", f"{mine / theirs:.3f}"),
-        ]
-    else:
-        why = "not installed (pip install 'ppor[peers]')" if peers else "skipped (--no-peers)"
-        rows.append(("SB3", why))
+    versus_sb3(rows, payload, mine, sb3_s if sb3 is not None else None, peers,
+               "SB3 SAC.train(gradient_steps=1, batch_size=256)", digits=2)  # fmt: skip
     report("learner (sac)", rows, payload, json_out)
