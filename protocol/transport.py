@@ -241,8 +241,12 @@ def listen_endpoints(cfg: zenoh.Config) -> list[str]:
 
 
 def zenoh_reason(e: BaseException) -> str:
-    """zenoh's error text without the Rust source locations it appends (`at /…/x.rs:12.`)."""
-    return re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(e)).strip()
+    """zenoh's error text without the Rust source locations it appends (`at /…/x.rs:12.`),
+    and a JSON5 error's message without the Rust debug form around it
+    (`Json5Err(Message { msg: "…", location: … })`)."""
+    text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(e)).strip()
+    inner = re.search(r'Json5Err\(Message \{ msg: "(.*?)", location', text)
+    return inner.group(1) if inner else text
 
 
 class ZenohTransport(Transport):

@@ -369,3 +369,12 @@ def test_synchronous_hub_delivers_inline() -> None:
     assert b.get("s/q", b"on:") == b"on:" + me.encode()
     assert hub.flush(0.1)
     hub.close()
+
+
+def test_a_malformed_endpoint_is_refused_with_zenohs_message_only() -> None:
+    with pytest.raises(TransportError) as err:
+        make_config(listen=["nonsense"])
+    text = str(err.value)
+    assert text.startswith("bad zenoh config: Endpoints must be of the form")
+    assert text.endswith(": nonsense")
+    assert "Json5Err" not in text and "location" not in text
