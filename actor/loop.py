@@ -175,7 +175,6 @@ class ActorLoop:
         self.env = env
         self.clock = clock
         self.slot = slot
-        self.outbox = outbox
         self.actor_id = actor_id
         self.cfg = cfg = config or LoopConfig()
         if cfg.chunk_max < 1:
@@ -191,7 +190,6 @@ class ActorLoop:
         self.rng = np.random.default_rng(cfg.seed)
         self._reset_seed: int | None = cfg.seed
         self.policy: PolicyHandle | None = None
-        self.outbox = outbox
         self.rollouts: Rollouts = (
             outbox
             if hasattr(outbox, "write")
