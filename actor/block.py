@@ -42,6 +42,7 @@ from ppor.actor.rows import row_fields
 from ppor.ipc.ring import RowRing
 from ppor.ipc.segment import Segment
 from ppor.ipc.seqlock import SeqlockRecord
+from ppor.policy.architecture import ARCH_KEYS
 
 # the loop's numbers, in record order; (name, integer?)
 LOOP_STATS: tuple[tuple[str, bool], ...] = (
@@ -181,7 +182,7 @@ _FIXED = 5  # version, iteration, sent_ns, arrived_ns, norm_count
 def architecture_meta(meta: Mapping[str, Any]) -> dict[str, Any]:
     """The architecture keys of a Weights message's meta, as they came (parsed by the loop,
     with `ppor.policy.weights.architecture_of`, so there is one parser)."""
-    return {k: meta.get(k) for k in ("hidden", "state_std", "log_std_min")}
+    return {k: meta.get(k) for k in ARCH_KEYS}
 
 
 class WeightsSegment:

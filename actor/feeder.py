@@ -126,7 +126,8 @@ class WeightsFeeder:
     def _agent_with(self, w: Weights) -> Agent:
         """An Agent holding `w`: a pooled one the loop no longer uses, refilled in place
         (0.1 ms) rather than a new one (3 ms of GIL-holding init), once the pool is full."""
-        from ppor.policy.weights import architecture_of, load_weights, weights_to_agent
+        from ppor.policy.architecture import architecture_of
+        from ppor.policy.weights import load_weights, weights_to_agent
 
         arch = architecture_of(w)
         if arch != self._pool_arch:

@@ -52,8 +52,8 @@ from ppor.clock import set_realtime_priority
 from ppor.errors import PporError
 from ppor.ipc.segment import Segment
 from ppor.ipc.spawn import bare_main
-from ppor.policy.networks import Agent
-from ppor.policy.weights import architecture_of
+from ppor.policy.architecture import architecture_of
+from ppor.policy.weights import ActingPolicy, build_policy
 
 log = logging.getLogger("ppor.actor")
 
@@ -85,7 +85,7 @@ class SharedPolicySlot:
         self._refused = False
         self._seen = 0  # record number last taken
         self._version = -1
-        self._agents: list[Agent] = []
+        self._agents: list[ActingPolicy] = []
         self._flat: list[torch.Tensor] = []  # each agent's parameters, views of one tensor
         self._next = 0
         self._failed_gen = 0  # a generation that could not be attached (logged once)
@@ -142,10 +142,10 @@ class SharedPolicySlot:
         if old is not None:
             old.close()
         try:
-            hidden, state_std, floor = architecture_of(
+            arch = architecture_of(
                 types.SimpleNamespace(meta=seg.arch, version=gen)  # type: ignore[arg-type]
             )
-            agents = [Agent(seg.obs_dim, seg.act_dim, hidden, state_std, floor) for _ in "ab"]
+            agents = [build_policy(arch, seg.obs_dim, seg.act_dim) for _ in "ab"]
             own = {name: tuple(p.shape) for name, p in agents[0].named_parameters()}
             if own != dict(seg.manifest):
                 raise ValueError(

@@ -16,6 +16,7 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import typer
 
 from ppor.bench.common import other_cpu, report, training_load
@@ -28,23 +29,24 @@ from ppor.protocol.transport import free_port
 def command(
     cycles: int = typer.Option(5000, min=10, help="actor control cycles to measure"),
     clock: str = typer.Option("realtime", help="realtime (dt = 40 ms) or fast"),
-    variant: str = typer.Option("replay", help="learner variant"),
+    variant: str = typer.Option("replay", help="learner variant: ppo, replay or sac"),
     load: bool = typer.Option(False, help="also run a real `ppor train` on the other core"),
     floor_s: float = typer.Option(10.0, min=0.0, help="first run the stall probe alone this long"),
     out: Path | None = typer.Option(None, help="run folder (default: a temporary one)"),
     json_out: bool = typer.Option(False, "--json", help="one JSON line"),
 ) -> None:
     """Start replay server, learner and actor (ur5-sim) and measure the actor's real time."""
-    from ppor.learner.commands import build_config
+    from ppor.learner.commands import build_train_config
     from ppor.service.run import Service, ServicePlan
 
-    _, cfg = build_config("ur5-sim", variant, None)
+    variant, _, cfg = build_train_config("ur5-sim", variant, None, None)
     folder = out or Path(tempfile.mkdtemp(prefix="ppor-bench-service-"))
     plan = ServicePlan(
         env="ur5-sim", variant=variant, steps=10**9, clock=clock, out=folder,
         port=free_port(), extra_actor=["--max-steps", str(cycles)],
     )  # fmt: skip
     latest: dict[str, dict] = {}
+    lags: list[int] = []  # the learner's newest weights version minus the actor's, sampled
     rx = Receiver(Stats, run=plan.run)
 
     def on_stats(key: str, payload: bytes) -> None:
@@ -69,6 +71,9 @@ def command(
             limit = cycles * 0.04 * 3 + 600 if clock == "realtime" else 1800
             while actor.poll() is None and time.monotonic() - t0 < limit:
                 time.sleep(0.5)
+                lag = weights_lag(latest)
+                if lag is not None:
+                    lags.append(lag)
             time.sleep(1.5)  # the actor's last Stats, and the learner's
         finally:
             sub.close()
@@ -112,11 +117,24 @@ def command(
         "idle_fraction_learning": a.get("idle_fraction"),
         "lockstep_wait_s": a.get("lockstep_wait_s"),
         "learner_iterations": lrn.get("iteration"),
+        "weights_lag_versions_p50": float(np.median(lags)) if lags else None,
+        "weights_lag_versions_max": max(lags) if lags else None,
         "replay_recompute_ms": rep.get("recompute_ms"),
         "wall_s": wall,
         "exit_codes": codes,
         "folder": str(folder),
     }
+    if variant == "sac":
+        # SAC's figures: the ratio sustained against the stored transitions (target
+        # gradient_steps / train_freq), and the updates behind one version of weights
+        payload.update(
+            update_to_data=lrn.get("update_to_data"),
+            update_to_data_target=cfg.updates_per_step,
+            learner_updates=lrn.get("updates"),
+            learner_updates_per_s=lrn.get("updates_per_s"),
+            learner_sample_wait_s=lrn.get("sample_wait_s"),
+            replay_fifo_size=rep.get("size"),
+        )
     steps = a.get("steps") or 0
     actor_wall = a.get("wall_s")
     if steps and actor_wall:
@@ -125,3 +143,12 @@ def command(
         payload["extrapolated_150k_wall_h"] = 150_000 * per / 3600
     rows = [(k, str(v)) for k, v in payload.items() if k not in ("bench",) and "events" not in k]
     report("service", rows, payload, json_out)
+
+
+def weights_lag(latest: dict[str, dict]) -> int | None:
+    """Versions the actor's policy is behind the learner's newest weights (None: unknown)."""
+    a, lrn = latest.get("actor", {}), latest.get("learner", {})
+    have, newest = a.get("policy_version"), lrn.get("weights_version")
+    if not isinstance(have, int) or not isinstance(newest, int) or have < 0:
+        return None
+    return max(0, newest - have)

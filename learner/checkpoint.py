@@ -78,3 +78,24 @@ def load_agent_state(agent: torch.nn.Module, state: dict[str, Any], path: Path) 
     except (RuntimeError, KeyError) as exc:
         first = str(exc).strip().splitlines()[0][:160]
         raise PporError(f"checkpoint {path} does not fit this run's networks: {first}") from None
+
+
+def refuse_config_change(path: Path, saved: dict[str, Any], mine: dict[str, Any]) -> None:
+    """PporError naming the first hyper-parameter this learner has other than the
+    checkpoint's run: a run cannot change them halfway."""
+    differ = [k for k in mine if k in saved and _plain(saved[k]) != _plain(mine[k])]
+    if differ:
+        k = differ[0]
+        raise PporError(
+            f"{path} was trained with {k}={saved[k]!r}, this learner has {mine[k]!r}; "
+            "drop the flag to continue that run, or start a new one in another --run-dir"
+        )
+
+
+def _plain(v: Any) -> Any:
+    """A config value as JSON would give it back (tuples are lists)."""
+    if isinstance(v, (list, tuple)):
+        return [_plain(x) for x in v]
+    if isinstance(v, dict):
+        return {k: _plain(x) for k, x in v.items()}
+    return v

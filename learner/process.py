@@ -20,10 +20,15 @@ import numpy as np
 import torch
 
 from ppor.errors import PporError
-from ppor.learner.checkpoint import load_agent_state, load_checkpoint, save_checkpoint
+from ppor.learner.checkpoint import (
+    load_agent_state,
+    load_checkpoint,
+    refuse_config_change,
+    save_checkpoint,
+)
 from ppor.learner.ppo import Minibatch, PPOUpdater
 from ppor.learner.presets import PPOConfig
-from ppor.learner.progress import SERVICE_FIELDS, EpisodeReturns, ProgressLog
+from ppor.learner.progress import SERVICE_FIELDS, ProgressLog
 from ppor.learner.variants import iterate, minibatch_from_rows
 from ppor.policy.networks import Agent
 from ppor.policy.weights import agent_to_weights
@@ -39,6 +44,7 @@ from ppor.protocol.messages import (
 )
 from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
+from ppor.replaymath.episodes import EpisodeReturns
 from ppor.replaymath.recompute import recompute_to_meta
 from ppor.replaymath.resampling import WeightStats
 from ppor.replaymath.wire import batch_from_message
@@ -221,15 +227,7 @@ class LearnerProcess:
 
     def _resume(self) -> None:
         st = load_checkpoint(self.ckpt)
-        saved = st.get("config", {})
-        mine = self.cfg.to_dict()
-        differ = [k for k in mine if k in saved and _plain(saved[k]) != _plain(mine[k])]
-        if differ:
-            k = differ[0]
-            raise PporError(
-                f"{self.ckpt} was trained with {k}={saved[k]!r}, this learner has {mine[k]!r}; "
-                "drop the flag to continue that run, or start a new one in another --run-dir"
-            )
+        refuse_config_change(self.ckpt, st.get("config", {}), self.cfg.to_dict())
         load_agent_state(self.agent, st, self.ckpt)
         self.updater.load_state_dict(st["updater"])
         self.gen.set_state(st["gen"])
@@ -388,12 +386,3 @@ class LearnerProcess:
         self.progress.close()
         self.node.publish_stats()
         self.node.close()
-
-
-def _plain(v: Any) -> Any:
-    """A config value as JSON would give it back (tuples are lists)."""
-    if isinstance(v, (list, tuple)):
-        return [_plain(x) for x in v]
-    if isinstance(v, dict):
-        return {k: _plain(x) for k, x in v.items()}
-    return v

@@ -187,3 +187,49 @@ class ScaledActor:
             return self.scale.to_env(a), float("nan")
         a, logp = self.agent.act(obs, rng, deterministic)
         return self.scale.to_env(a), logp
+
+
+class RawObservations:
+    """The normaliser slot of a SAC acting policy: SAC acts on raw observations (SB3's SAC has
+    no normaliser), so the statistics a weights message carries are not applied."""
+
+    def load_arrays(self, mean: np.ndarray, var: np.ndarray, count: float) -> None:
+        """Nothing to adopt (the SAC learner sends mean 0, variance 1, count 0)."""
+
+
+class SACActingPolicy(nn.Module):
+    """What an actor acts with under SAC weights: the squashed actor and the env's Box scale,
+    with the acting interface of ``policy.networks.Agent`` (``act``, ``normalizer``,
+    ``obs_dim``/``act_dim``), so the actor's loop and safety path are the same for PPO and SAC.
+    Its parameters are the actor's, named ``actor.*``: exactly what ``sac_to_weights`` sends.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int],
+        low: np.ndarray,
+        high: np.ndarray,
+    ) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.act_dim = act_dim
+        self.hidden = tuple(int(h) for h in hidden)
+        self.actor = SquashedGaussianActor(obs_dim, act_dim, hidden)
+        self.scale = ActionScale(low, high)
+        self.normalizer = RawObservations()
+
+    @torch.no_grad()
+    def act(
+        self, obs: np.ndarray, rng: np.random.Generator, deterministic: bool = False
+    ) -> tuple[np.ndarray, float]:
+        """One action in the env's units, and log π of its squashed form. Deterministic:
+        tanh(μ), with the log-prob at zero noise (finite, as a rollout row needs)."""
+        x = torch.from_numpy(np.asarray(obs, dtype=np.float32)).unsqueeze(0)
+        if deterministic:
+            noise = torch.zeros((1, self.act_dim))
+        else:
+            noise = torch.from_numpy(rng.standard_normal((1, self.act_dim)).astype(np.float32))
+        a, logp = self.actor.sample(x, noise)
+        return self.scale.to_env(a[0].numpy()), float(logp[0])

@@ -1,8 +1,8 @@
 """Agent ⇄ Weights message: what the learner publishes and actors and the replay server adopt.
 
-The message carries the policy and value parameters and the normaliser statistics, so a
+The message carries the acting policy's parameters and the normaliser statistics, so a
 receiver rebuilds exactly the function the learner had; the architecture travels in
-``meta``: ``hidden`` (the widths), ``state_std`` and ``log_std_min`` (absent: no floor).
+``meta`` (see ``policy.architecture``).
 """
 
 from __future__ import annotations
@@ -10,8 +10,16 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from ppor.policy.architecture import Architecture, architecture_of
 from ppor.policy.networks import Agent
+from ppor.policy.sac_networks import SACActingPolicy, SACAgent
 from ppor.protocol.messages import Weights
+
+ActingPolicy = Agent | SACActingPolicy
+
+
+def _floats(values: np.ndarray) -> str:
+    return ",".join(repr(float(x)) for x in np.asarray(values).ravel())
 
 
 def agent_to_weights(agent: Agent, version: int, **meta: int | float | str | bool) -> Weights:
@@ -38,24 +46,53 @@ def agent_to_weights(agent: Agent, version: int, **meta: int | float | str | boo
     )
 
 
-Architecture = tuple[tuple[int, ...], bool, float | None]
+def sac_to_weights(
+    agent: SACAgent,
+    low: np.ndarray,
+    high: np.ndarray,
+    version: int,
+    **meta: int | float | str | bool,
+) -> Weights:
+    """A Weights message of a SAC agent's actor (the critics stay with the learner), for an
+    env whose Box is [low, high]; the normaliser fields are the identity (SAC acts on raw
+    observations)."""
+    params = {
+        f"actor.{name}": t.detach().to(torch.float32).numpy().copy()
+        for name, t in agent.actor.named_parameters()
+    }
+    arch: dict[str, int | float | str | bool] = {
+        "family": "sac",
+        "hidden": ",".join(map(str, agent.hidden)),
+        "action_low": _floats(low),
+        "action_high": _floats(high),
+    }
+    return Weights(
+        version=version,
+        obs_dim=agent.obs_dim,
+        act_dim=agent.act_dim,
+        params=params,
+        norm_mean=np.zeros(agent.obs_dim),
+        norm_var=np.ones(agent.obs_dim),
+        norm_count=0.0,
+        meta={**arch, **meta},
+    )
 
 
-def architecture_of(w: Weights) -> Architecture:
-    """(hidden widths, state-dependent std, log-std floor): what an agent must be built as."""
-    text = str(w.meta.get("hidden", "64,64"))
-    try:
-        hidden = tuple(int(x) for x in text.split(",") if x)
-    except ValueError:
-        raise ValueError(f"weights v{w.version}: bad hidden widths {text!r}") from None
-    floor = w.meta.get("log_std_min")
-    if floor is not None and not isinstance(floor, (int, float)):
-        raise ValueError(f"weights v{w.version}: bad log_std_min {floor!r}")
-    return hidden, bool(w.meta.get("state_std", False)), None if floor is None else float(floor)
+def build_policy(arch: Architecture, obs_dim: int, act_dim: int) -> ActingPolicy:
+    """A fresh policy of ``arch`` (ValueError when it cannot fit ``act_dim``)."""
+    if arch.family == "sac":
+        if not (len(arch.action_low) == len(arch.action_high) == act_dim):
+            raise ValueError(
+                f"sac weights: action bounds of {len(arch.action_low)} and "
+                f"{len(arch.action_high)} values for act_dim {act_dim}"
+            )
+        low, high = np.array(arch.action_low), np.array(arch.action_high)
+        return SACActingPolicy(obs_dim, act_dim, arch.hidden, low, high)
+    return Agent(obs_dim, act_dim, arch.hidden, arch.state_std, arch.log_std_min)
 
 
-def load_weights(agent: Agent, w: Weights) -> None:
-    """Copy a Weights message into an existing agent of the same shape."""
+def load_weights(agent: ActingPolicy, w: Weights) -> None:
+    """Copy a Weights message into an existing policy of the same architecture."""
     own = dict(agent.named_parameters())
     if set(own) != set(w.params):
         missing = sorted(set(own) ^ set(w.params))
@@ -69,10 +106,9 @@ def load_weights(agent: Agent, w: Weights) -> None:
     agent.normalizer.load_arrays(w.norm_mean, w.norm_var, w.norm_count)
 
 
-def weights_to_agent(w: Weights) -> Agent:
-    """A fresh agent built from a Weights message (for actors and the replay server)."""
-    hidden, state_std, floor = architecture_of(w)
-    agent = Agent(w.obs_dim, w.act_dim, hidden, state_std, floor)
+def weights_to_agent(w: Weights) -> ActingPolicy:
+    """A fresh policy built from a Weights message (for actors and the replay server)."""
+    agent = build_policy(architecture_of(w), w.obs_dim, w.act_dim)
     load_weights(agent, w)
     agent.eval()
     return agent

@@ -76,6 +76,11 @@ def sample(run: str) -> str:
     return f"{root(run)}/replay/sample"
 
 
+def transitions(run: str) -> str:
+    """Queryable: TransitionRequest -> TransitionReply (uniform draws, for SAC)."""
+    return f"{root(run)}/replay/transitions"
+
+
 def _role_pid(role: str, process_id: str) -> str:
     if role != ANY and role not in ROLES:
         raise ValueError(f"role {role!r} must be one of {ROLES} or '*'")

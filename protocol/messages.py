@@ -542,6 +542,62 @@ class SampleReply(Message):
             raise MessageError("inconsistent", "an error reply carries no arrays")
 
 
+_TRANSITION_ARRAYS = ("obs", "next_obs", "action", "reward", "terminated")
+
+
+@dataclass(kw_only=True, eq=False)
+class TransitionRequest(Message):
+    """An off-policy learner (SAC) asks for transitions drawn uniformly from the FIFO.
+
+    ``batch_size`` 0 asks only how many are stored (the learner paces its updates by it).
+    """
+
+    SCHEMA: ClassVar[str] = "transition_request"
+    VERSION: ClassVar[int] = 1
+
+    request_id: str = spec(ID)
+    batch_size: int = spec(Int(0))
+    seed: int | None = spec(Opt(Int(0)), default=None)
+
+    def check(self, ctx: _Ctx) -> None:
+        if self.batch_size > ctx.limits.max_rows:
+            raise MessageError("bad_value", f"batch_size {self.batch_size} > max_rows")
+
+
+@dataclass(kw_only=True, eq=False)
+class TransitionReply(Message):
+    """Uniformly drawn transitions (actions as the actors logged them, in the env's units),
+    the FIFO's counts, and the actors' episode returns as the server saw them; or ``error``.
+    """
+
+    SCHEMA: ClassVar[str] = "transition_reply"
+    VERSION: ClassVar[int] = 1
+
+    request_id: str = spec(ID)
+    stored: int = spec(Int(0))  # transitions in the FIFO now
+    added: int = spec(Int(0))  # transitions ever stored (the learner's data count)
+    episodes: int = spec(Int(0), default=0)
+    return_mean_100: float | None = spec(Opt(Float()), default=None)  # None: no episode yet
+    obs: np.ndarray | None = spec(Opt(Arr(_F4, ("B", "obs_dim"), min_rows=1)), default=None)
+    next_obs: np.ndarray | None = spec(Opt(Arr(_F4, ("B", "obs_dim"))), default=None)
+    action: np.ndarray | None = spec(Opt(Arr(_F4, ("B", "act_dim"))), default=None)
+    reward: np.ndarray | None = spec(Opt(Arr(_F4, ("B",))), default=None)
+    terminated: np.ndarray | None = spec(Opt(Arr(_B1, ("B",))), default=None)
+    error: str | None = spec(Opt(Str(text=True)), default=None)
+
+    def check(self, ctx: _Ctx) -> None:
+        present = [getattr(self, k) is not None for k in _TRANSITION_ARRAYS]
+        if any(present) and not all(present):
+            raise MessageError("inconsistent", "a reply with rows needs every array")
+        if self.error is not None and any(present):
+            raise MessageError("inconsistent", "an error reply carries no rows")
+        if self.stored > self.added:
+            raise MessageError("inconsistent", f"stored {self.stored} > added {self.added}")
+
+    def __len__(self) -> int:
+        return 0 if self.reward is None else int(self.reward.shape[0])
+
+
 @dataclass(kw_only=True, eq=False)
 class Stats(Message):
     """Periodic numbers of one process (cycle times, losses, ESS...), for `ppor status`."""

@@ -1,11 +1,18 @@
 """``ppor replay``: the replay-server process.
 
-It stores the actors' chunks durably (``replay.store``), acknowledges them, cuts them into
-on-policy batches the learner pulls, keeps the FIFO buffer R, recomputes ρ, λ'-returns and
-V-trace over R on every new weights version, and answers importance-resampled sample
-requests. Ingest, recompute and the query handlers run on separate threads, so a recompute
-never delays an acknowledgement and a sample request never waits for a recompute: it is
-answered from the newest finished snapshot, or told that snapshot is stale.
+It stores the actors' chunks durably (``replay.store``) and acknowledges them. For PPO and
+PPO with Replay (``family="ppo"``) it cuts them into on-policy batches the learner pulls,
+keeps the FIFO buffer R, recomputes ρ, λ'-returns and V-trace over R on every new weights
+version, and answers importance-resampled sample requests. Ingest, recompute and the query
+handlers run on separate threads, so a recompute never delays an acknowledgement and a
+sample request never waits for a recompute: it is answered from the newest finished
+snapshot, or told that snapshot is stale.
+
+For SAC (``family="sac"``) it keeps instead a uniform FIFO of single transitions
+(``replaymath.uniform``, ``fifo_capacity`` rows, rebuilt from the same durable log on a
+restart) and answers TransitionRequests with uniform draws and its counts; there are no
+batches and no recompute. The FIFO has its own lock, held only to copy rows in or out, never
+across the log's write and fsync, so a sampling request never waits for ingest.
 """
 
 from __future__ import annotations
@@ -32,18 +39,22 @@ from ppor.protocol.messages import (
     RolloutChunk,
     SampleReply,
     SampleRequest,
+    TransitionReply,
+    TransitionRequest,
     Weights,
 )
 from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
 from ppor.replay.assembly import BatchAssembler
 from ppor.replaymath.buffer import ReplayBuffer
+from ppor.replaymath.episodes import EpisodeReturns
 from ppor.replaymath.recompute import (
     RecomputeConfig,
     ReplaySnapshot,
     build_snapshot,
     recompute_from_meta,
 )
+from ppor.replaymath.uniform import UniformReplay
 from ppor.replaymath.wire import batch_from_message
 
 log = logging.getLogger("ppor.replay")
@@ -56,6 +67,14 @@ class ReplayServerConfig:
     recompute: RecomputeConfig = RecomputeConfig()
     keep_batches: int = 64  # assembled batches kept for the learner to pull
     fsync: bool = True
+    family: str = "ppo"  # the learner's: ppo (batches, R, recompute) or sac (uniform FIFO)
+    fifo_capacity: int = 1_000_000  # sac: transitions the FIFO keeps
+
+    def __post_init__(self) -> None:
+        if self.family not in ("ppo", "sac"):
+            raise ValueError(f"replay server family {self.family!r} (choose ppo or sac)")
+        if self.fifo_capacity < 1:
+            raise ValueError("the FIFO must hold at least one transition")
 
 
 class _Dedup:
@@ -101,7 +120,14 @@ class ReplayServer:
         self._weights: queue.Queue[Weights] = queue.Queue(maxsize=1)
         self.chunks = Receiver(RolloutChunk, run=run, name="rollout chunk")
         self.weights_rx = Receiver(Weights, run=run, name="weights")
-        self.requests_rx = Receiver((SampleRequest, BatchRequest), run=run, name="request")
+        self.requests_rx = Receiver(
+            (SampleRequest, BatchRequest, TransitionRequest), run=run, name="request"
+        )
+        self.sac = cfg.family == "sac"
+        self.fifo: UniformReplay | None = None  # sac: made at the first chunk (its sizes)
+        self._fifo_lock = threading.Lock()  # the FIFO's rows and counts, nothing else
+        self.episodes = EpisodeReturns()  # sac: the learner sees no trajectories
+        self.total_transitions = 0
         self.control_rx = Receiver(Control, run=run, name="control")
         self.counters = defaultdict(int)
         self.last_recompute_ms = float("nan")
@@ -111,15 +137,19 @@ class ReplayServer:
         self._restore()
         self._threads = [
             threading.Thread(target=self._ingest_loop, name="replay-ingest", daemon=True),
-            threading.Thread(target=self._recompute_loop, name="replay-recompute", daemon=True),
         ]
         self._decls = [
             transport.subscribe(keys.rollouts(run), self._on_chunk),
-            transport.subscribe(keys.weights(run), self._on_weights),
             transport.subscribe(keys.control(run, "replay"), self._on_control),
             transport.queryable(keys.sample(run), self._on_sample),
             transport.queryable(keys.batch_query(run), self._on_batch_query),
+            transport.queryable(keys.transitions(run), self._on_transitions),
         ]
+        if not self.sac:  # SAC's weights need no recompute here
+            self._threads.append(
+                threading.Thread(target=self._recompute_loop, name="replay-recompute", daemon=True)
+            )
+            self._decls.append(transport.subscribe(keys.weights(run), self._on_weights))
         for th in self._threads:
             th.start()
 
@@ -133,7 +163,9 @@ class ReplayServer:
                 continue
             self._store(got.msg, payload=None)
             n += 1
-        if n:
+        if n and self.sac:
+            log.info("restored %d chunks: FIFO %d transitions", n, len(self.fifo or ()))
+        elif n:
             log.info(
                 "restored %d chunks: %d batches, buffer %d transitions",
                 n,
@@ -159,7 +191,10 @@ class ReplayServer:
             if got is None:
                 continue
             chunk = got.msg
-            if self._store(chunk, payload):
+            stored = self._store(chunk, payload)
+            if stored is None:
+                continue  # refused: not acknowledged
+            if stored:
                 self.counters["chunks_accepted"] += 1
             else:
                 self.counters["chunks_duplicate"] += 1
@@ -171,19 +206,61 @@ class ReplayServer:
             )
             self.node.publish(keys.acks(self.run, chunk.actor_id), ack)
 
-    def _store(self, chunk: RolloutChunk, payload: bytes | None) -> bool:
-        """Log (when live), dedup, assemble; False for a duplicate."""
+    def _store(self, chunk: RolloutChunk, payload: bytes | None) -> bool | None:
+        """Log (when live), dedup, assemble or add to the FIFO; False for a duplicate, None
+        for a chunk the FIFO cannot hold (other sizes than the run's)."""
         with self._lock:
+            if self.sac and not self._fits(chunk):
+                return None
             if not self._dedup[chunk.actor_id].add(chunk.chunk_seq):
                 return False
             if payload is not None:
                 self.log.append(payload)  # durable before it is acknowledged
+            if self.sac:
+                self._add_to_fifo(chunk)
+                return True
             for msg in self.assembler.add(chunk):
                 self.buffer.add(batch_from_message(msg))
                 self._ready[msg.batch_id] = self.node.encoder.encode(msg)
                 while len(self._ready) > self.cfg.keep_batches:
                     self._ready.popitem(last=False)
         return True
+
+    def _fits(self, chunk: RolloutChunk) -> bool:
+        """Whether the FIFO (made now for the first chunk) holds rows of this chunk's sizes."""
+        obs_dim, act_dim = chunk.obs.shape[1], chunk.action.shape[1]
+        if self.fifo is None:
+            self.fifo = UniformReplay(self.cfg.fifo_capacity, obs_dim, act_dim)
+            return True
+        if (obs_dim, act_dim) == (self.fifo.obs.shape[1], self.fifo.actions.shape[1]):
+            return True
+        if not self.counters["chunks_unfit"]:
+            log.error(
+                "actor %s sends obs %d / act %d; this run's FIFO holds %d / %d: refused",
+                chunk.actor_id,
+                obs_dim,
+                act_dim,
+                self.fifo.obs.shape[1],
+                self.fifo.actions.shape[1],
+            )
+        self.counters["chunks_unfit"] += 1
+        return False
+
+    def _add_to_fifo(self, chunk: RolloutChunk) -> None:
+        assert self.fifo is not None
+        done = np.asarray(chunk.terminated) | np.asarray(chunk.truncated)
+        self.episodes.add(
+            [chunk.actor_id], np.zeros(len(chunk), np.int32), chunk.episode_id, chunk.reward, done
+        )
+        self.total_transitions += len(chunk)
+        with self._fifo_lock:
+            self.fifo.add(
+                chunk.obs,
+                chunk.next_obs,
+                chunk.action,
+                chunk.reward,
+                np.asarray(chunk.terminated, np.float32),
+            )
 
     # -- recompute ----------------------------------------------------------------------------
     def _on_weights(self, key: str, payload: bytes) -> None:
@@ -243,7 +320,11 @@ class ReplayServer:
             return None
         req = got.msg
         snap = self.snapshot
-        if snap is None:
+        if self.sac:
+            reply = SampleReply.failure(
+                req.request_id, "this replay server serves SAC (uniform transitions), not R"
+            )
+        elif snap is None:
             reply = SampleReply.failure(req.request_id, "empty: no recomputed buffer yet")
         elif snap.version < req.weights_version:
             reply = SampleReply.failure(
@@ -264,6 +345,48 @@ class ReplayServer:
                 **snap.rows(idx),
             )
             self.counters["samples_served"] += 1
+        return self.node.encoder.encode(reply)
+
+    def _on_transitions(self, payload: bytes) -> bytes | None:
+        got = self.requests_rx.receive(payload)
+        if got is None or not isinstance(got.msg, TransitionRequest):
+            return None
+        req = got.msg
+        if not self.sac:
+            reply = TransitionReply(
+                request_id=req.request_id,
+                stored=0,
+                added=0,
+                error="this replay server keeps PPO batches (family ppo), not a SAC FIFO",
+            )
+            return self.node.encoder.encode(reply)
+        rng = np.random.default_rng(req.seed) if req.seed is not None else self._rng
+        rows = None
+        with self._fifo_lock:
+            fifo = self.fifo
+            stored, added = (0, 0) if fifo is None else (fifo.size, fifo.added)
+            if req.batch_size and stored:
+                rows = fifo.sample(req.batch_size, rng)  # type: ignore[union-attr]
+        arrays = {}
+        if rows is not None:
+            arrays = dict(
+                obs=rows.obs,
+                next_obs=rows.next_obs,
+                action=rows.actions,
+                reward=rows.rewards,
+                terminated=rows.terminated > 0.5,
+            )
+            self.counters["transition_draws"] += 1
+        mean = self.episodes.mean()
+        reply = TransitionReply(
+            request_id=req.request_id,
+            stored=stored,
+            added=added,
+            episodes=self.episodes.total,
+            return_mean_100=mean if mean == mean else None,
+            error="empty: no transition stored yet" if req.batch_size and not stored else None,
+            **arrays,
+        )
         return self.node.encoder.encode(reply)
 
     def _on_batch_query(self, payload: bytes) -> bytes | None:
@@ -288,11 +411,17 @@ class ReplayServer:
     # -- stats and shutdown -------------------------------------------------------------------
     def _stats(self) -> tuple[int, dict]:
         snap = self.snapshot
+        if self.sac:
+            size = 0 if self.fifo is None else len(self.fifo)
+            sac = {"return_mean_100": self.episodes.mean(), "episodes": self.episodes.total}
+        else:
+            size, sac = len(self.buffer), {}
         values = {
-            "size": len(self.buffer),
+            "size": size,
             "batches": self.assembler.next_batch_id,
             "pending_rows": self.assembler.pending_rows,
-            "transitions": self.assembler.total_transitions,
+            "transitions": self.total_transitions if self.sac else self.assembler.total_transitions,
+            **sac,
             "recompute_ms": self.last_recompute_ms,
             "buffer_version": -1 if snap is None else snap.version,
             "log_records": self.log.records,

@@ -14,7 +14,7 @@ from pathlib import Path
 import typer
 
 from ppor.errors import PporError
-from ppor.learner.knobs import with_knobs
+from ppor.learner.knobs import with_train_knobs
 from ppor.protocol.run_folder import DEFAULT_RUN, claim_run_folder
 
 RUN_HELP = "run id: the key space ppor/<run>/v1/..."
@@ -40,21 +40,30 @@ def _stop_on_signals(stop) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-def _env_dims(env: str) -> tuple[int, int]:
+def _env_space(env: str) -> tuple[int, int, tuple[float, ...], tuple[float, ...]]:
+    """(obs_dim, act_dim, action low, action high) of the env."""
     from ppor.envs.registry import make_env
 
     e = make_env(env, seed=0)
-    dims = e.observation_space.shape[0], e.action_space.shape[0]
+    space = e.action_space
+    out = (
+        e.observation_space.shape[0],
+        space.shape[0],
+        tuple(float(x) for x in space.low),
+        tuple(float(x) for x in space.high),
+    )
     e.close()
-    return dims
+    return out
 
 
 def replay(
     env: str = typer.Option("ur5-sim", help="env family, for the preset"),
-    variant: str = typer.Option("replay", help="ppo or replay (the learner's)"),
+    variant: str = typer.Option("replay", help="ppo, replay or sac (the learner's)"),
     preset: str | None = typer.Option(None, help="hyper-parameter preset"),
     batch_size: int | None = typer.Option(None, min=1, help="on-policy batch size"),
-    buffer_size: int | None = typer.Option(None, min=1, help="replay capacity (transitions)"),
+    buffer_size: int | None = typer.Option(
+        None, min=1, help="replay capacity in transitions (sac: the FIFO's, default 1M)"
+    ),
     run: str = typer.Option(DEFAULT_RUN, help=RUN_HELP),
     run_dir: Path = typer.Option(Path("runs/service"), help="where the durable log lives"),
     listen: list[str] = typer.Option([], help=LISTEN_HELP),
@@ -65,30 +74,32 @@ def replay(
     ),
 ) -> None:
     """The replay server: durable chunk log, batches, recompute, importance resampling."""
-    from ppor.learner.commands import build_config
+    from ppor.learner.commands import build_train_config
     from ppor.protocol.node import open_transport
     from ppor.replay.server import ReplayServer, ReplayServerConfig
 
-    _, cfg = build_config(
+    variant, _, cfg = build_train_config(
         env, variant, preset, dict(batch_size=batch_size, buffer_size=buffer_size)
     )
-    claim_run_folder(run_dir, run)
-    _setup_logging(run_dir, "replay")
-    transport = open_transport(listen, connect, zenoh_config, what="replay server")
-    server = ReplayServer(
-        transport,
-        run,
-        run_dir,
-        ReplayServerConfig(
+    if variant == "sac":
+        server_cfg = ReplayServerConfig(
+            batch_size=cfg.batch_size, fsync=fsync, family="sac", fifo_capacity=cfg.buffer_size
+        )
+    else:
+        server_cfg = ReplayServerConfig(
             batch_size=cfg.batch_size,
             buffer_size=cfg.buffer_size,
             recompute=cfg.recompute,
             fsync=fsync,
-        ),
-    )
+        )
+    claim_run_folder(run_dir, run)
+    _setup_logging(run_dir, "replay")
+    transport = open_transport(listen, connect, zenoh_config, what="replay server")
+    server = ReplayServer(transport, run, run_dir, server_cfg)
     _stop_on_signals(server._stop.set)
     logging.getLogger("ppor.replay").info(
-        "replay server up: batch %d, capacity %d, log %s",
+        "replay server up (%s): batch %d, capacity %d, log %s",
+        "uniform FIFO for sac" if variant == "sac" else "batches and R",
         cfg.batch_size,
         cfg.buffer_size,
         server.log.path,
@@ -98,15 +109,18 @@ def replay(
     transport.close()
 
 
-@with_knobs
+@with_train_knobs
 def learner(
     env: str = typer.Option("ur5-sim", help="env (for observation/action sizes and preset)"),
-    variant: str = typer.Option("replay", help="ppo or replay"),
+    variant: str = typer.Option("replay", help="ppo, replay or sac"),
     preset: str | None = typer.Option(None, help="hyper-parameter preset"),
     steps: int = typer.Option(150_000, min=1, help="stop after this many transitions"),
     seed: int = typer.Option(0, help="seed of networks and sampling"),
     max_policy_lag: int | None = typer.Option(
         None, min=0, help="iterations a batch may lag and still get the on-policy stage"
+    ),
+    publish_every: int | None = typer.Option(
+        None, min=1, help="sac: gradient steps between weights published (default 10)"
     ),
     resume: bool = typer.Option(False, help="continue from run-dir/learner.pt"),
     run: str = typer.Option(DEFAULT_RUN, help=RUN_HELP),
@@ -116,13 +130,19 @@ def learner(
     zenoh_config: str | None = typer.Option(None, help=CONFIG_HELP),
     knobs: dict | None = None,
 ) -> None:
-    """The learner: on-policy stage, off-policy stage from the replay server, weights out."""
+    """The learner: PPO's on-policy and off-policy stages from the replay server, or SAC's
+    gradient steps on its uniform draws; weights out."""
     from ppor.learner.checkpoint import load_checkpoint
-    from ppor.learner.commands import build_config
+    from ppor.learner.commands import build_train_config
     from ppor.learner.process import LearnerProcess, LearnerSpec
+    from ppor.learner.sac.process import SACLearnerProcess, SACLearnerSpec
     from ppor.protocol.node import open_transport
 
-    preset_name, cfg = build_config(env, variant, preset, knobs)
+    variant, preset_name, cfg = build_train_config(env, variant, preset, knobs)
+    if variant == "sac" and max_policy_lag is not None:
+        raise PporError("--max-policy-lag applies to ppo and replay; SAC learns off-policy")
+    if variant != "sac" and publish_every is not None:
+        raise PporError("--publish-every applies to variant sac only")
     if resume and (run_dir / LearnerProcess.CHECKPOINT).exists():
         load_checkpoint(run_dir / LearnerProcess.CHECKPOINT)  # a damaged one fails here, at once
     claim_run_folder(run_dir, run)
@@ -130,12 +150,21 @@ def learner(
     import torch
 
     torch.set_num_threads(1)
-    obs_dim, act_dim = _env_dims(env)
+    obs_dim, act_dim, low, high = _env_space(env)
     transport = open_transport(listen, connect, zenoh_config, what="learner")
-    spec = LearnerSpec(
-        cfg, obs_dim, act_dim, steps, seed, run_dir, max_policy_lag, env=env, preset=preset_name
-    )
-    proc = LearnerProcess(transport, run, spec, resume=resume)
+    proc: LearnerProcess | SACLearnerProcess
+    if variant == "sac":
+        sac_spec = SACLearnerSpec(
+            cfg, obs_dim, act_dim, low, high, steps, seed, run_dir,
+            publish_every=publish_every or 10, env=env, preset=preset_name,
+        )  # fmt: skip
+        proc = SACLearnerProcess(transport, run, sac_spec, resume=resume)
+    else:
+        spec = LearnerSpec(
+            cfg, obs_dim, act_dim, steps, seed, run_dir, max_policy_lag, env=env,
+            preset=preset_name,
+        )  # fmt: skip
+        proc = LearnerProcess(transport, run, spec, resume=resume)
     _stop_on_signals(proc.stop)
     worker = threading.Thread(target=proc.run_forever, name="learner", daemon=True)
     worker.start()
@@ -149,7 +178,7 @@ def learner(
 
 def run(
     env: str = typer.Option("ur5-sim", help="ur5-sim (simulated UR5-2D), fetchreach-dense, ..."),
-    variant: str = typer.Option("replay", help="ppo or replay"),
+    variant: str = typer.Option("replay", help="ppo, replay or sac"),
     preset: str | None = typer.Option(None, help="hyper-parameter preset (default: the paper's)"),
     steps: int = typer.Option(150_000, min=1, help="transitions to learn from"),
     seed: int = typer.Option(0, help="seed"),
@@ -163,12 +192,14 @@ def run(
     status: bool = typer.Option(True, "--status/--no-status", help="live status console"),
 ) -> None:
     """The main job: replay server, learner and N actors as processes, with the live status."""
-    from ppor.learner.commands import build_config
+    from ppor.learner.commands import build_train_config
     from ppor.service.run import ServicePlan, run_service
 
     if clock not in ("realtime", "fast"):
         raise PporError(f"unknown clock {clock!r} (choose realtime or fast)")
-    _, cfg = build_config(env, variant, preset)
+    variant, _, cfg = build_train_config(env, variant, preset, None)
+    if variant == "sac" and lockstep:
+        raise PporError("--lockstep waits for each PPO iteration's weights; SAC has none")
     plan = ServicePlan(env, variant, preset, steps, seed, clock, out, lockstep, port, actors=actors)
     if lockstep:
         plan.lockstep_batch(cfg.batch_size)  # refused here, before anything starts
@@ -178,4 +209,6 @@ def run(
 def register(app: typer.Typer) -> None:
     app.command(help="The main job: all processes on this machine, with the live status.")(run)
     app.command(help="The replay server: durable log, batches, recompute, resampling.")(replay)
-    app.command(help="The learner: PPO / PPO with Replay, weights published over Zenoh.")(learner)
+    app.command(help="The learner: PPO, PPO with Replay or SAC, weights published over Zenoh.")(
+        learner
+    )

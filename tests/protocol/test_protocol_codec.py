@@ -22,6 +22,8 @@ from ppor.protocol.messages import (
     SampleReply,
     SampleRequest,
     Stats,
+    TransitionReply,
+    TransitionRequest,
     Weights,
     decode,
     encode,
@@ -112,6 +114,22 @@ def make_reply(b: int = 6) -> SampleReply:
     )
 
 
+def make_transitions(b: int = 5) -> TransitionReply:
+    rng = np.random.default_rng(3)
+    return TransitionReply(
+        request_id="t1",
+        stored=900,
+        added=1200,
+        episodes=12,
+        return_mean_100=-3.25,
+        obs=rng.standard_normal((b, 8), dtype=np.float32),
+        next_obs=rng.standard_normal((b, 8), dtype=np.float32),
+        action=rng.uniform(-1, 1, (b, 2)).astype(np.float32),
+        reward=rng.standard_normal(b, dtype=np.float32),
+        terminated=rng.random(b) < 0.3,
+    )
+
+
 def all_messages() -> list[Message]:
     return [
         make_chunk(),
@@ -134,6 +152,11 @@ def all_messages() -> list[Message]:
         Control(command="checkpoint", args={"path": "runs/x/ckpt", "tag": 3}),
         BatchRequest(after=-1),
         BatchRequest(after=41),
+        TransitionRequest(request_id="t1", batch_size=256, seed=3),
+        TransitionRequest(request_id="t2", batch_size=0),
+        make_transitions(),
+        TransitionReply(request_id="t2", stored=0, added=0),  # counts only
+        TransitionReply(request_id="t3", stored=0, added=0, error="empty"),
     ]
 
 

@@ -19,6 +19,7 @@ from ppor.protocol.messages import (
     RolloutChunk,
     SampleReply,
     Stats,
+    TransitionReply,
     Weights,
     decode,
     encode,
@@ -206,6 +207,41 @@ CASES: list[tuple[str, bytes, str]] = [
         "inconsistent",
     ),
     (
+        "transitions with rows missing one array",
+        tamper(
+            payload(TransitionReply(request_id="t1", stored=1, added=1)),
+            set_array("reward", np.zeros(3, np.float32)),
+        ),
+        "inconsistent",
+    ),
+    (
+        "transitions stored beyond added",
+        tamper(
+            payload(TransitionReply(request_id="t1", stored=1, added=1)),
+            lambda w: w["body"].update(stored=5),
+        ),
+        "inconsistent",
+    ),
+    (
+        "transitions NaN reward",
+        tamper(
+            payload(
+                TransitionReply(
+                    request_id="t1",
+                    stored=1,
+                    added=1,
+                    obs=np.zeros((1, 3), np.float32),
+                    next_obs=np.zeros((1, 3), np.float32),
+                    action=np.zeros((1, 2), np.float32),
+                    reward=np.zeros(1, np.float32),
+                    terminated=np.zeros(1, bool),
+                )
+            ),
+            set_array("reward", np.array([np.nan], np.float32)),
+        ),
+        "non_finite",
+    ),
+    (
         "stats non-scalar",
         tamper(
             payload(Stats(role="replay", process_id="r0", weights_version=1)),
@@ -231,6 +267,8 @@ def _expected_kind(name: str) -> Any:
         return SampleReply
     if name.startswith("stats"):
         return Stats
+    if name.startswith("transitions"):
+        return TransitionReply
     return RolloutChunk
 
 
