@@ -64,6 +64,11 @@ COLUMNS: dict[str, tuple[tuple[str, str], ...]] = {
         ("clip_fraction", "clip frac"),
         ("updates_per_s", "updates/s"),
         ("explained_variance", "expl. var"),
+        # sac's (a column shows only when a process sends it)
+        ("updates", "updates"),
+        ("update_to_data", "UTD"),
+        ("alpha", "alpha"),
+        ("q_mean", "Q mean"),
     ),
 }
 # what the actor also sends but the console does not need to spell out

@@ -164,3 +164,18 @@ def test_board_counts_malformed_stats() -> None:
     board = StatusBoard(RUN)
     board.on_stats_payload("k", b"\x00garbage")
     assert board.snapshot().refused == 1 and isinstance(board.receiver, Receiver)
+
+
+def test_a_sac_learner_shows_its_own_columns_and_a_ppo_one_not() -> None:
+    board = StatusBoard(RUN, clock=lambda: 0.0)
+    board.on_stats(received(stats(
+        "learner", "l0", 40, state="updating", iteration=2, updates=4000, update_to_data=0.998,
+        alpha=0.052, q_mean=31.4, updates_per_s=24.9, value_loss=0.4, policy_loss=-30.1,
+    )))  # fmt: skip
+    out = text_of(board.snapshot())
+    for word in ("UTD", "0.998", "alpha", "0.052", "Q mean", "31.4", "4000", "updating"):
+        assert word in out, word
+    assert "update_to_data=" not in out and "KL" not in out  # columns, and no PPO blanks
+    ppo = StatusBoard(RUN, clock=lambda: 0.0)
+    ppo.on_stats(received(stats("learner", "l1", 3, iteration=3, approx_kl=0.01)))
+    assert "UTD" not in text_of(ppo.snapshot())
