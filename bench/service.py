@@ -21,6 +21,7 @@ import typer
 
 from ppor.bench.common import other_cpu, report, training_load
 from ppor.bench.stalls import StallProbe, attribution_report, probe_floor, probe_summary
+from ppor.errors import PporError
 from ppor.protocol import keys
 from ppor.protocol.messages import Receiver, Stats
 from ppor.protocol.transport import free_port
@@ -37,7 +38,7 @@ def command(
 ) -> None:
     """Start replay server, learner and actor (ur5-sim) and measure the actor's real time."""
     from ppor.learner.commands import build_train_config
-    from ppor.service.run import Service, ServicePlan
+    from ppor.service.run import Service, ServicePlan, last_error_line
 
     variant, _, cfg = build_train_config("ur5-sim", variant, None, None)
     folder = out or Path(tempfile.mkdtemp(prefix="ppor-bench-service-"))
@@ -71,6 +72,13 @@ def command(
             limit = cycles * 0.04 * 3 + 600 if clock == "realtime" else 1800
             while actor.poll() is None and time.monotonic() - t0 < limit:
                 time.sleep(0.5)
+                died = {r: c for r, c in svc.exited().items() if r != "actor"}
+                if died:  # the actor would wait for weights until the limit
+                    role, code = next(iter(died.items()))
+                    raise PporError(
+                        f"bench service: the {role} exited with code {code}: "
+                        f"{last_error_line(folder, role)}"
+                    )
                 lag = weights_lag(latest)
                 if lag is not None:
                     lags.append(lag)
