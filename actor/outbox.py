@@ -100,6 +100,7 @@ class ReliableOutbox:
             "resent": self.resent,
             "acked": self.acked,
             "outbox_full": self.refused_puts,
+            "outbox_capacity": self.capacity,  # the chunks it keeps while none are acked
             "encode_errors": self.encode_errors,
         }
 

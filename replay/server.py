@@ -13,6 +13,11 @@ For SAC (``family="sac"``) it keeps instead a uniform FIFO of single transitions
 restart) and answers TransitionRequests with uniform draws and its counts; there are no
 batches and no recompute. The FIFO has its own lock, held only to copy rows in or out, never
 across the log's write and fsync, so a sampling request never waits for ingest.
+
+A chunk is acknowledged only once its record is durable. When the log cannot be written (a
+full disk, an I/O error) the chunk is refused, not acknowledged: the server says why once,
+reports ``disk_error`` and ``log_write_errors`` in its stats, and acknowledges again as soon
+as a write succeeds; the actors resend what was not acknowledged.
 """
 
 from __future__ import annotations
@@ -84,8 +89,11 @@ class _Dedup:
         self.seen: set[int] = set()
         self.through = -1
 
+    def __contains__(self, seq: int) -> bool:
+        return seq <= self.through or seq in self.seen
+
     def add(self, seq: int) -> bool:
-        if seq <= self.through or seq in self.seen:
+        if seq in self:
             return False
         self.seen.add(seq)
         while self.through + 1 in self.seen:
@@ -130,6 +138,7 @@ class ReplayServer:
         self.total_transitions = 0
         self.control_rx = Receiver(Control, run=run, name="control")
         self.counters = defaultdict(int)
+        self.disk_error = ""  # why the log cannot be written now ("" when it can)
         self.last_recompute_ms = float("nan")
         self._rng = np.random.default_rng()
         self.log = ChunkLog(Path(run_dir) / "replay" / "chunks.log", fsync=cfg.fsync)
@@ -212,10 +221,12 @@ class ReplayServer:
         with self._lock:
             if self.sac and not self._fits(chunk):
                 return None
-            if not self._dedup[chunk.actor_id].add(chunk.chunk_seq):
+            dedup = self._dedup[chunk.actor_id]
+            if chunk.chunk_seq in dedup:
                 return False
-            if payload is not None:
-                self.log.append(payload)  # durable before it is acknowledged
+            if payload is not None and not self._log(payload):
+                return None  # not stored: not acknowledged, and the actor resends it
+            dedup.add(chunk.chunk_seq)
             if self.sac:
                 self._add_to_fifo(chunk)
                 return True
@@ -224,6 +235,27 @@ class ReplayServer:
                 self._ready[msg.batch_id] = self.node.encoder.encode(msg)
                 while len(self._ready) > self.cfg.keep_batches:
                     self._ready.popitem(last=False)
+        return True
+
+    def _log(self, payload: bytes) -> bool:
+        """Append durably; on a write error (disk full, read-only, I/O) say why once, count
+        it, and refuse the chunk until the log takes records again."""
+        try:
+            self.log.append(payload)  # durable before it is acknowledged
+        except OSError as exc:
+            self.counters["log_write_errors"] += 1
+            if not self.disk_error:
+                log.error(
+                    "replay log %s cannot be written (%s): not acknowledging chunks until it "
+                    "can; the actors keep theirs and resend",
+                    self.log.path,
+                    exc.strerror or exc,
+                )
+            self.disk_error = str(exc.strerror or exc)
+            return False
+        if self.disk_error:
+            log.warning("replay log %s is written again: acknowledging", self.log.path)
+            self.disk_error = ""
         return True
 
     def _fits(self, chunk: RolloutChunk) -> bool:
@@ -425,6 +457,7 @@ class ReplayServer:
             "recompute_ms": self.last_recompute_ms,
             "buffer_version": -1 if snap is None else snap.version,
             "log_records": self.log.records,
+            "disk_error": self.disk_error or "none",
             "refused": self.chunks.counts()["refused"] + self.requests_rx.counts()["refused"],
             **{k: v for k, v in self.counters.items()},
         }

@@ -77,6 +77,7 @@ def replay(
     from ppor.learner.commands import build_train_config
     from ppor.protocol.node import open_transport
     from ppor.replay.server import ReplayServer, ReplayServerConfig
+    from ppor.replay.store import check_log_writable
 
     variant, _, cfg = build_train_config(
         env, variant, preset, dict(batch_size=batch_size, buffer_size=buffer_size)
@@ -94,6 +95,7 @@ def replay(
         )
     claim_run_folder(run_dir, run)
     _setup_logging(run_dir, "replay")
+    check_log_writable(run_dir / "replay" / "chunks.log")  # before the network: fail fast
     transport = open_transport(listen, connect, zenoh_config, what="replay server")
     server = ReplayServer(transport, run, run_dir, server_cfg)
     _stop_on_signals(server._stop.set)
