@@ -1,6 +1,6 @@
 """``ppor replay``: the replay-server process.
 
-It stores the actors' chunks durably (``replay.store``) and acknowledges them. For PPO and
+It stores the actors' chunks durably (``protocol.chunk_log``) and acknowledges them. For PPO and
 PPO with Replay (``family="ppo"``) it cuts them into on-policy batches the learner pulls,
 keeps the FIFO buffer R, recomputes ρ, λ'-returns and V-trace over R on every new weights
 version, and answers importance-resampled sample requests. Ingest, recompute and the query
@@ -111,7 +111,7 @@ class ReplayServer:
         cfg: ReplayServerConfig,
         process_id: str = "replay",
     ) -> None:
-        from ppor.replay.store import ChunkLog
+        from ppor.protocol.chunk_log import ChunkLog
 
         self.t = transport
         self.run = run

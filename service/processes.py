@@ -75,9 +75,9 @@ def replay(
 ) -> None:
     """The replay server: durable chunk log, batches, recompute, importance resampling."""
     from ppor.learner.commands import build_train_config
+    from ppor.protocol.chunk_log import check_log_writable
     from ppor.protocol.node import open_transport
     from ppor.replay.server import ReplayServer, ReplayServerConfig
-    from ppor.replay.store import check_log_writable
 
     variant, _, cfg = build_train_config(
         env, variant, preset, dict(batch_size=batch_size, buffer_size=buffer_size)

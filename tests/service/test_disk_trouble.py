@@ -15,13 +15,13 @@ import textwrap
 import pytest
 from service_support import SMALL, StatsWatch, plan
 
-from ppor.replay.store import ChunkLog
+from ppor.protocol.chunk_log import ChunkLog
 from ppor.service.run import Service
 
 _LIMITED_APPEND = textwrap.dedent(
     """
     import json, os, resource, sys
-    from ppor.replay.store import ChunkLog
+    from ppor.protocol.chunk_log import ChunkLog
     log = ChunkLog(sys.argv[1], fsync=True)
     for i in range(3):
         log.append(bytes([i]) * 1000)

@@ -16,9 +16,9 @@ import pytest
 from service_support import SMALL, StatsWatch, learner_rows, plan
 
 from ppor.protocol import keys
+from ppor.protocol.chunk_log import ChunkLog
 from ppor.protocol.messages import BatchRequest, Encoder, OnPolicyBatch, Receiver, RolloutChunk
 from ppor.protocol.transport import ZenohTransport, free_port, loopback_endpoint
-from ppor.replay.store import ChunkLog
 from ppor.replaymath.wire import batch_from_message
 from ppor.service.run import Service, child_commands
 from ppor.service.status import DEAD, LIVE, attach

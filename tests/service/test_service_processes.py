@@ -12,8 +12,8 @@ from service_support import SMALL, StatsWatch, learner_rows, plan
 from ppor.learner.checkpoint import load_checkpoint
 from ppor.learner.trainer import greedy_policy_return, random_policy_return
 from ppor.policy.networks import Agent
+from ppor.protocol.chunk_log import ChunkLog
 from ppor.protocol.transport import free_port
-from ppor.replay.store import ChunkLog
 from ppor.service.run import Service, ServicePlan
 
 

@@ -1,4 +1,5 @@
-"""The replay server's durable store: an append-only log of accepted chunk payloads.
+"""An append-only log of chunk payloads: the replay server's durable store of accepted
+chunks, and the actors' audit of the chunks they made (``bench chaos``).
 
 Each record is ``MAGIC | u32 length | u32 crc32 | payload`` where the payload is the chunk's
 validated wire message exactly as received. A chunk is acknowledged only after its record is
@@ -24,7 +25,7 @@ from pathlib import Path
 
 from ppor.errors import PporError
 
-log = logging.getLogger("ppor.replay.store")
+log = logging.getLogger("ppor.protocol.chunk_log")
 
 MAGIC = b"PPRC"
 _HEAD = struct.Struct("<4sII")
