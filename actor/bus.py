@@ -51,7 +51,7 @@ from ppor.actor.block import (
 )
 from ppor.actor.feeder import WeightsFeeder, refusal_counts
 from ppor.actor.options import ActorOptions
-from ppor.actor.outbox import ReliableOutbox
+from ppor.actor.outbox import ChunkAudit, ReliableOutbox
 from ppor.actor.rows import ChunkAssembler
 from ppor.clock import clear_realtime_priority
 from ppor.errors import PporError
@@ -141,9 +141,15 @@ class Bus:
         self.term = False  # SIGTERM came
         self._term_deadline: float | None = None
         self.control: Receiver[Control] = Receiver(Control, run=opts.run, logger=log)
-        self.outbox = ReliableOutbox(
-            transport, opts.run, actor_id, capacity=opts.outbox_capacity, resend_s=opts.resend_s
+        self.audit = (
+            ChunkAudit(opts.run_dir / "audit", actor_id)
+            if opts.audit and opts.run_dir is not None
+            else None
         )
+        self.outbox = ReliableOutbox(
+            transport, opts.run, actor_id, capacity=opts.outbox_capacity,
+            resend_s=opts.resend_s, audit=self.audit,
+        )  # fmt: skip
         self.weights = WeightsOut(block)
         self.feeder = SharedWeightsFeeder(
             transport, opts.run, self.weights, block.obs_dim, block.act_dim, requests.stop
@@ -253,6 +259,8 @@ class Bus:
                 pass
         self.feeder.close()
         self.outbox.close()
+        if self.audit is not None:
+            self.audit.close()
         self.t.close()
         self.weights.close()
 

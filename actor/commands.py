@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from ppor.errors import PporError
 from ppor.protocol.run_folder import DEFAULT_RUN
 
 
@@ -56,6 +57,9 @@ def actor(
         max=99,
         help="SCHED_FIFO priority of the paced loop (needs CAP_SYS_NICE); 0: off.",
     ),  # fmt: skip
+    audit: bool = typer.Option(
+        False, "--audit", help="Record every chunk made and acked in RUN_DIR/audit (chaos)."
+    ),
 ) -> None:
     """Run the real-time actor: act with the newest weights, stream rollouts to the replay
     server, publish cycle-time stats; Ctrl-C or a stop command stops the arm cleanly."""
@@ -83,7 +87,10 @@ def actor(
         resend_s=resend,
         flush_s=flush,
         rt_priority=rt_priority,
+        audit=audit,
     )
+    if audit and run_dir is None:
+        raise PporError("--audit writes into --run-dir: give one")
     code = run_actor(opts)
     if code:
         raise typer.Exit(code)

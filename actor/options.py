@@ -38,6 +38,7 @@ class ActorOptions:
     connect_retry_s: float = 1.0
     rt_priority: int = 10  # SCHED_FIFO priority of the RT thread when paced; 0: off
     ring_rows: int = RING_ROWS
+    audit: bool = False  # record made and acked chunks in run_dir/audit (bench chaos)
 
     def resolved_id(self) -> str:
         return self.actor_id or f"{self.robot}-{os.getpid()}"

@@ -13,16 +13,46 @@ from __future__ import annotations
 
 import collections
 import logging
+import os
+import struct
 import threading
 import time
+from pathlib import Path
 
 from ppor.clock import set_realtime_priority
 from ppor.protocol import keys
+from ppor.protocol.chunk_log import ChunkLog
 from ppor.protocol.codec import MessageError
 from ppor.protocol.messages import Encoder, Inbox, Receiver, RolloutAck, RolloutChunk
 from ppor.protocol.transport import Transport, TransportError
 
 log = logging.getLogger("ppor.actor.outbox")
+
+
+class ChunkAudit:
+    """What one actor session made and had acknowledged, for ``ppor bench chaos`` to check
+    against the replay server's log, row by row: ``<id>-<pid>.made.log`` holds every chunk's
+    payload as first sent, ``<id>-<pid>.acked.log`` the chunk_seq of every ack, in the
+    replay log's record format. Not fsynced: a killed actor's writes are in the kernel
+    already, and only a host crash could lose them."""
+
+    def __init__(self, folder: Path, actor_id: str) -> None:
+        stem = Path(folder) / f"{actor_id}-{os.getpid()}"
+        self._made = ChunkLog(stem.with_suffix(".made.log"), fsync=False)
+        self._acked = ChunkLog(stem.with_suffix(".acked.log"), fsync=False)
+
+    def made(self, payload: bytes) -> None:
+        self._made.append(payload)
+
+    def acked(self, seq: int) -> None:
+        self._acked.append(_SEQ.pack(seq))
+
+    def close(self) -> None:
+        self._made.close()
+        self._acked.close()
+
+
+_SEQ = struct.Struct("<q")
 
 
 class ReliableOutbox:
@@ -40,6 +70,7 @@ class ReliableOutbox:
         poll_s: float = 0.02,
         resend_batch: int = 64,
         priority: int = 0,
+        audit: ChunkAudit | None = None,
     ) -> None:
         self.transport = transport
         self.run = run
@@ -50,6 +81,7 @@ class ReliableOutbox:
         self.poll_s = poll_s
         self.resend_batch = resend_batch  # most resends per round, so acks keep flowing
         self.priority = priority  # SCHED_FIFO priority of the sender thread (0: normal)
+        self.audit = audit
         self.key = keys.rollouts(run, actor_id)
         self.encoder = Encoder(run, f"actor/{actor_id}")
         self.acks: Inbox[RolloutAck] = Inbox(Receiver(RolloutAck, run=run, logger=log))
@@ -154,6 +186,8 @@ class ReliableOutbox:
                 self._release(1)
                 continue
             due = time.monotonic() + self.resend_s
+            if self.audit is not None:
+                self.audit.made(payload)
             self._unacked[chunk.chunk_seq] = (payload, due, self.resend_s)
             self._publish(payload)
             self.sent += 1
@@ -164,13 +198,18 @@ class ReliableOutbox:
             ack = got.msg
             if ack.actor_id != self.actor_id:
                 continue
+            acked = []
             if ack.through >= 0:
                 for seq in [s for s in self._unacked if s <= ack.through]:
                     del self._unacked[seq]
-                    done += 1
+                    acked.append(seq)
             for seq in ack.seqs.tolist():
                 if self._unacked.pop(int(seq), None) is not None:
-                    done += 1
+                    acked.append(int(seq))
+            done += len(acked)
+            if self.audit is not None:
+                for seq in acked:
+                    self.audit.acked(seq)
         if done:
             self.acked += done
             self._release(done)

@@ -300,7 +300,12 @@ class LearnerProcess:
             train_on_policy=not skip_on,
             progress=progress,
         )
-        stats.update(policy_lag=lag, on_policy_skipped=int(skip_on))
+        stats.update(
+            policy_lag=lag,
+            on_policy_skipped=int(skip_on),
+            batch_digest=msg.rows_digest(),
+            opt_steps=self.updater.opt.steps[0],
+        )
         if not skip_on:
             self.updates += self.cfg.on_epochs * (len(batch) // self.cfg.minibatch_size)
         if self.cfg.variant == "replay":

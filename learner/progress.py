@@ -20,7 +20,11 @@ PROGRESS_FIELDS = [
     "off_clip_fraction", "ess_frac_policy", "ess_frac_value", "off_epochs_run", "log_std",
     "lr", "reward_scale", "recompute_ms", "iteration_s", "steps_per_s", "wall_s",
 ]  # fmt: skip
-SERVICE_FIELDS = ["version", "batch", "policy_lag", "on_policy_skipped"]
+# batch_digest: OnPolicyBatch.rows_digest of the batch learnt from; opt_steps: Adam's steps
+# of the policy group after the iteration (both for bench chaos's audit of a resume)
+SERVICE_FIELDS = [
+    "version", "batch", "policy_lag", "on_policy_skipped", "batch_digest", "opt_steps",
+]  # fmt: skip
 
 
 class ProgressLog:

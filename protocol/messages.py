@@ -469,6 +469,21 @@ class OnPolicyBatch(Message):
     def __len__(self) -> int:
         return int(self.obs.shape[0])
 
+    def rows_digest(self) -> str:
+        """blake2b-128 of the rows (actors, then every row array in order): what the learner
+        logs per batch, so an audit can check its batches against the replay log's."""
+        h = hashlib.blake2b(digest_size=16)
+        h.update(pack([self.batch_id, [self.actors[i] for i in range(len(self.actors))]]))
+        for name in ("actor_index", *_BATCH_ROWS):
+            h.update(memoryview(np.ascontiguousarray(getattr(self, name))).cast("B"))
+        return h.hexdigest()
+
+
+_BATCH_ROWS = (
+    "obs", "next_obs", "action", "reward", "terminated", "truncated", "logp_mu",
+    "policy_version", "episode_id",
+)  # fmt: skip
+
 
 @dataclass(kw_only=True, eq=False)
 class BatchRequest(Message):

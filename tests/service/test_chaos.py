@@ -1,0 +1,72 @@
+"""``bench chaos`` on the real processes: one SIGKILL of each role at seeded random moments,
+and every promise read off the audit is 0."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+import numpy as np
+
+from ppor.bench.chaos import audit_learner, audit_rows, run_campaign, schedule
+from ppor.protocol.chunk_log import ChunkLog
+
+ZERO = (
+    "acked_rows_lost", "acked_chunks_not_in_audit", "rows_stored_twice", "rows_stored_not_made",
+    "rows_stored_differ", "batch_digest_mismatches", "batches_skipped", "optimiser_steps_wrong",
+    "crashes", "actor_missed_at_learner_kills", "actor_missed_at_replay_kills",
+)  # fmt: skip
+
+
+def test_the_schedule_kills_every_role_before_any_twice_and_is_seeded() -> None:
+    a = schedule(np.random.default_rng(4), 7, 300.0)
+    assert sorted(k.role for k in a[:3]) == ["actor", "learner", "replay"]
+    assert [k.at_s for k in a] == sorted(k.at_s for k in a) and a[0].at_s >= 45.0
+    assert all(b.at_s - c.at_s >= 8.0 for b, c in zip(a[1:], a, strict=False))
+    assert [(k.role, k.at_s) for k in a] == [
+        (k.role, k.at_s) for k in schedule(np.random.default_rng(4), 7, 300.0)
+    ]
+
+
+def test_a_kill_of_each_process_loses_no_acked_row_and_the_learner_resumes(tmp_path) -> None:
+    got = run_campaign(
+        kills=3, seconds=60.0, seed=2, clock="realtime", batch_size=100, out=tmp_path / "run"
+    )
+    assert (got["kills_learner"], got["kills_replay"], got["kills_actor"]) == (1, 1, 1)
+    nonzero = {k: got[k] for k in ZERO if got[k] != 0}
+    assert not nonzero, (nonzero, got["crash_lines"], got["kills"])
+    assert got["rows_acked"] > 300 and got["rows_stored"] >= got["rows_acked"]
+    assert got["batches_consumed"] >= 2
+    assert got["learner_resumes_said"] == got["learner_restarts"] == 1
+    assert got["exit_codes_at_stop"] == {"learner": 0, "replay": 0, "actor": 0}
+
+    # the audit sees what it is there to see: a chunk stored twice, a lost acked chunk,
+    # a batch the learner did not get as the log has it, an optimiser that restarted
+    run = tmp_path / "run"
+    bad = tmp_path / "bad"
+    shutil.copytree(run, bad)
+    log = bad / "replay" / "chunks.log"
+    payloads = list(ChunkLog(log, fsync=False).replay())
+    keep = ChunkLog(log.with_suffix(".new"), fsync=False)
+    for p in payloads[:-1] + [payloads[0]]:  # the last chunk lost, the first one twice
+        keep.append(p)
+    keep.close()
+    log.with_suffix(".new").replace(log)
+    rows = audit_rows(bad, got_run_id(run))
+    assert rows["rows_stored_twice"] > 0 and rows["acked_rows_lost"] > 0
+    with open(bad / "progress.csv") as fh:
+        table = list(csv.DictReader(fh))
+    table[-1]["opt_steps"] = "3"
+    table[0]["batch_digest"] = "0" * 32
+    with open(bad / "progress.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(table[0]))
+        w.writeheader()
+        w.writerows(table)
+    shutil.copy(run / "replay" / "chunks.log", log)
+    learner = audit_learner(bad, got_run_id(run), 100)
+    assert learner["optimiser_steps_wrong"] == 1 and learner["batch_digest_mismatches"] == 1
+
+
+def got_run_id(folder) -> str:
+    return json.loads((folder / "run.json").read_text())["run"]
