@@ -49,14 +49,14 @@ from ppor.actor.block import (
     ActorBlock,
     WeightsOut,
 )
-from ppor.actor.feeder import WeightsFeeder, refusal_counts
+from ppor.actor.feeder import WeightsFeeder
 from ppor.actor.options import ActorOptions
 from ppor.actor.outbox import ChunkAudit, ReliableOutbox
 from ppor.actor.rows import ChunkAssembler
 from ppor.clock import clear_realtime_priority
 from ppor.errors import PporError
 from ppor.protocol import keys
-from ppor.protocol.messages import Control, Receiver, Weights
+from ppor.protocol.messages import CONTROL_REPLAY_WINDOW, Control, Receiver, Weights, refusal_counts
 from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
 
@@ -140,7 +140,9 @@ class Bus:
         self.started = started
         self.term = False  # SIGTERM came
         self._term_deadline: float | None = None
-        self.control: Receiver[Control] = Receiver(Control, run=opts.run, logger=log)
+        self.control: Receiver[Control] = Receiver(
+            Control, run=opts.run, logger=log, replay_window=CONTROL_REPLAY_WINDOW
+        )
         self.audit = (
             ChunkAudit(opts.run_dir / "audit", actor_id)
             if opts.audit and opts.run_dir is not None

@@ -152,15 +152,3 @@ class WeightsFeeder:
     def close(self) -> None:
         self._sub.close()
         self._thread.join(timeout=3.0)
-
-
-def refusal_counts(receivers: dict[str, Receiver[Any]]) -> dict[str, int]:
-    """`refused` in all, and `refused.<what>.<reason>` for each receiver's refusals."""
-    out = {"refused": 0}
-    for name, r in receivers.items():
-        for reason, n in r.counts().items():
-            if reason.startswith("refused."):
-                out[f"refused.{name}.{reason[8:]}"] = n
-            elif reason == "refused":
-                out["refused"] += n
-    return out

@@ -34,6 +34,7 @@ from ppor.policy.networks import Agent
 from ppor.policy.weights import agent_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import (
+    CONTROL_REPLAY_WINDOW,
     BatchRequest,
     Control,
     OnPolicyBatch,
@@ -41,6 +42,7 @@ from ppor.protocol.messages import (
     SampleReply,
     SampleRequest,
     new_request_id,
+    refusal_counts,
 )
 from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
@@ -200,7 +202,9 @@ class LearnerProcess:
             transport, self.node, self.agent, self.cfg, self.rng, self._stop
         )
         self.batch_rx = Receiver(OnPolicyBatch, run=run, name="batch")
-        self.control_rx = Receiver(Control, run=run, name="control")
+        self.control_rx = Receiver(
+            Control, run=run, name="control", replay_window=CONTROL_REPLAY_WINDOW
+        )
         self._weights_payload = b""
         self._decls = [
             transport.queryable(keys.weights_latest(run), lambda _p: self._weights_payload),
@@ -381,6 +385,17 @@ class LearnerProcess:
             "updates_per_s": self.updates / elapsed,
             "sample_wait_s": self.source.wait_s if hasattr(self, "source") else 0.0,
             **{k: v for k, v in self.last_stats.items() if isinstance(v, (int, float))},
+            **refusal_counts(
+                {  # those made yet: the node may report before __init__ is done
+                    name: rx
+                    for name, rx in (
+                        ("batch", getattr(self, "batch_rx", None)),
+                        ("sample", getattr(getattr(self, "source", None), "rx", None)),
+                        ("control", getattr(self, "control_rx", None)),
+                    )
+                    if rx is not None
+                }
+            ),
         }
         return self.version, values
 

@@ -627,6 +627,9 @@ class Stats(Message):
 
 
 CONTROL_COMMANDS = ("stop", "checkpoint", "pause", "resume")
+# A Control receiver refuses a replayed command (the same sender and seq, or older than
+# its last this many): a captured "pause" sent again must not pause the arm again.
+CONTROL_REPLAY_WINDOW = 256
 
 
 @dataclass(kw_only=True, eq=False)
@@ -747,12 +750,19 @@ class Encoder:
     """Stamps messages of one sender with its run, sender id and a growing sequence number."""
 
     def __init__(
-        self, run: str, sender: str, *, start_seq: int = 0, limits: Limits = DEFAULT_LIMITS
+        self,
+        run: str,
+        sender: str,
+        *,
+        start_seq: int | None = None,
+        limits: Limits = DEFAULT_LIMITS,
     ) -> None:
         _ENVELOPE_SPECS["run"].check(run, "run", _Ctx(limits))
         _ENVELOPE_SPECS["sender"].check(sender, "sender", _Ctx(limits))
         self.run, self.sender, self.limits = run, sender, limits
-        self._seq = start_seq
+        # Default: µs since the epoch, so a restarted sender numbers on above its last
+        # session and a receiver's replay window (``Receiver(replay_window=...)``) holds.
+        self._seq = time.time_ns() // 1000 if start_seq is None else start_seq
         self._lock = threading.Lock()
 
     @property
@@ -788,8 +798,14 @@ class Receiver(Generic[M]):
         name: str = "",
         logger: logging.Logger | None = None,
         log_interval_s: float = 5.0,
+        replay_window: int = 0,
     ) -> None:
         self.expected, self.run, self.limits = expected, run, limits
+        # > 0: refuse, as "replayed", a (sender, seq) among the sender's newest replay_window
+        # seqs or below them (commands, where a replay would act twice)
+        self.replay_window = replay_window
+        self._seen: collections.OrderedDict[str, set[int]] = collections.OrderedDict()
+        self._floor: dict[str, int] = {}
         if name:
             self.name = name
         elif isinstance(expected, type):
@@ -815,9 +831,38 @@ class Receiver(Generic[M]):
         except Exception as e:  # a decoder bug must not crash the process loop either
             self._refuse(MessageError("internal_error", f"{type(e).__name__}: {e}"), key)
             return None
+        if self.replay_window and not self._fresh(got.env.sender, got.env.seq):
+            self._refuse(
+                MessageError("replayed", f"{got.env.sender} seq {got.env.seq} seen before"), key
+            )
+            return None
         with self._lock:
             self.accepted += 1
         return Received(got.env, got.msg, key) if key else got
+
+    MAX_SENDERS = 1024  # senders whose window is kept (the least recent is forgotten)
+
+    def _fresh(self, sender: str, seq: int) -> bool:
+        """Record (sender, seq); False when it was seen, or is at or below a seq already
+        dropped from the window (the window keeps the sender's newest seqs)."""
+        with self._lock:
+            if seq < self._floor.get(sender, -1):
+                return False
+            seen = self._seen.get(sender)
+            if seen is None:
+                seen = self._seen[sender] = set()
+                while len(self._seen) > self.MAX_SENDERS:
+                    old, _ = self._seen.popitem(last=False)
+                    self._floor.pop(old, None)
+            self._seen.move_to_end(sender)
+            if seq in seen:
+                return False
+            seen.add(seq)
+            if len(seen) > self.replay_window:
+                gone = min(seen)
+                seen.discard(gone)
+                self._floor[sender] = max(self._floor.get(sender, -1), gone + 1)
+            return True
 
     def _refuse(self, e: MessageError, key: str) -> None:
         now = time.monotonic()
@@ -890,3 +935,15 @@ class Inbox(Generic[M]):
 
     def __len__(self) -> int:
         return len(self._q)
+
+
+def refusal_counts(receivers: dict[str, Receiver[Any]]) -> dict[str, int]:
+    """`refused` in all, and `refused.<what>.<reason>` for each receiver's refusals."""
+    out = {"refused": 0}
+    for name, r in receivers.items():
+        for reason, n in r.counts().items():
+            if reason.startswith("refused."):
+                out[f"refused.{name}.{reason[8:]}"] = n
+            elif reason == "refused":
+                out["refused"] += n
+    return out

@@ -37,6 +37,7 @@ from ppor.policy.evaluation import evaluate_buffer
 from ppor.policy.weights import load_weights, weights_to_agent
 from ppor.protocol import keys
 from ppor.protocol.messages import (
+    CONTROL_REPLAY_WINDOW,
     BatchRequest,
     Control,
     Receiver,
@@ -47,6 +48,7 @@ from ppor.protocol.messages import (
     TransitionReply,
     TransitionRequest,
     Weights,
+    refusal_counts,
 )
 from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
@@ -136,7 +138,9 @@ class ReplayServer:
         self._fifo_lock = threading.Lock()  # the FIFO's rows and counts, nothing else
         self.episodes = EpisodeReturns()  # sac: the learner sees no trajectories
         self.total_transitions = 0
-        self.control_rx = Receiver(Control, run=run, name="control")
+        self.control_rx = Receiver(
+            Control, run=run, name="control", replay_window=CONTROL_REPLAY_WINDOW
+        )
         self.counters = defaultdict(int)
         self.disk_error = ""  # why the log cannot be written now ("" when it can)
         self.last_recompute_ms = float("nan")
@@ -458,7 +462,14 @@ class ReplayServer:
             "buffer_version": -1 if snap is None else snap.version,
             "log_records": self.log.records,
             "disk_error": self.disk_error or "none",
-            "refused": self.chunks.counts()["refused"] + self.requests_rx.counts()["refused"],
+            **refusal_counts(
+                {
+                    "chunk": self.chunks,
+                    "request": self.requests_rx,
+                    "weights": self.weights_rx,
+                    "control": self.control_rx,
+                }
+            ),
             **{k: v for k, v in self.counters.items()},
         }
         if snap is not None:

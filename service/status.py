@@ -292,6 +292,14 @@ def _details(row: ProcessRow, shown: set[str]) -> str:
     text = " ".join(f"{k}={fmt(v)}" for k, v in extra[:DETAILS_MAX])
     if len(extra) > DETAILS_MAX:
         text += f" (+{len(extra) - DETAILS_MAX})"
+    # every refusal by what was refused and why, first: an operator must see them
+    refused = [
+        f"{k[len('refused.') :]}={fmt(v)}"
+        for k, v in sorted(row.values.items())
+        if k.startswith("refused.") and v
+    ]
+    if refused:
+        text = ("refused " + " ".join(refused) + (" | " + text if text else "")).strip()
     return text
 
 

@@ -47,11 +47,13 @@ from ppor.policy.sac_networks import ActionScale
 from ppor.policy.weights import sac_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import (
+    CONTROL_REPLAY_WINDOW,
     Control,
     Receiver,
     TransitionReply,
     TransitionRequest,
     new_request_id,
+    refusal_counts,
 )
 from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
@@ -142,7 +144,9 @@ class SACLearnerProcess:
         self.progress = ProgressLog(run_dir, append=resumed, extra_fields=SERVICE_SAC_FIELDS)
         self.node = Node(transport, run, "learner", process_id, self._stats)
         self.rx = Receiver(TransitionReply, run=run, name="transition reply")
-        self.control_rx = Receiver(Control, run=run, name="control")
+        self.control_rx = Receiver(
+            Control, run=run, name="control", replay_window=CONTROL_REPLAY_WINDOW
+        )
         self._weights_payload = b""
         self._decls = [
             transport.queryable(keys.weights_latest(run), lambda _p: self._weights_payload),
@@ -356,6 +360,16 @@ class SACLearnerProcess:
                 for k, v in self.last_stats.items()
                 if k in ("alpha", "q_mean", "value_loss", "policy_loss", "entropy")
             },
+            **refusal_counts(
+                {
+                    name: rx
+                    for name, rx in (
+                        ("transitions", getattr(self, "rx", None)),
+                        ("control", getattr(self, "control_rx", None)),
+                    )
+                    if rx is not None
+                }
+            ),
         }
         return self.version, values
 

@@ -371,3 +371,22 @@ def test_inbox_never_raises_and_bounds_its_queue() -> None:
         inbox.on_sample("k", enc.encode(chunk(chunk_seq=10 + i)))
     latest = inbox.latest()
     assert latest is not None and latest.msg.chunk_seq == 12 and len(inbox) == 0
+
+
+def test_a_replay_window_refuses_a_command_sent_again_but_not_reordered_or_restarted() -> None:
+    rx = Receiver(Control, run=RUN, replay_window=4)
+    enc = Encoder(RUN, "run/supervisor", start_seq=100)
+    pause, resume, stop = (enc.encode(Control(command=c)) for c in ("pause", "resume", "stop"))
+    assert rx.receive(resume) is not None and rx.receive(pause) is not None  # reordered: fine
+    assert rx.receive(pause) is None  # the same message again: refused
+    assert rx.counts()["refused.replayed"] == 1
+    for _ in range(2):  # seqs 103, 104: the window is full
+        assert rx.receive(enc.encode(Control(command="checkpoint"))) is not None
+    assert rx.receive(stop) is not None  # seq 102, late but never seen: fine
+    assert rx.receive(resume) is None  # seq 101 again
+    assert rx.receive(enc.encode(Control(command="checkpoint"))) is not None  # 105
+    assert rx.receive(resume) is None and rx.counts()["refused.replayed"] == 3  # below
+    # a restarted sender numbers on from the clock, above its last session
+    again = Encoder(RUN, "run/supervisor")
+    assert again.next_seq > 10**15 and rx.receive(again.encode(Control(command="stop")))
+    assert Receiver(Control, run=RUN).receive(pause) is not None  # off by default

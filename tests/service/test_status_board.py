@@ -179,3 +179,16 @@ def test_a_sac_learner_shows_its_own_columns_and_a_ppo_one_not() -> None:
     ppo = StatusBoard(RUN, clock=lambda: 0.0)
     ppo.on_stats(received(stats("learner", "l1", 3, iteration=3, approx_kl=0.01)))
     assert "UTD" not in text_of(ppo.snapshot())
+
+
+def test_refusals_show_by_what_was_refused_and_why() -> None:
+    board = StatusBoard(RUN, clock=lambda: 0.0)
+    board.on_stats(received(stats(
+        "replay", "r0", 2, size=10, refused=5, **{
+            "refused.chunk.malformed": 3, "refused.control.replayed": 2,
+            "refused.weights.bad_hash": 0,
+        },
+    )))  # fmt: skip
+    out = text_of(board.snapshot())
+    assert "refused chunk.malformed=3 control.replayed=2" in out
+    assert "bad_hash" not in out  # a reason that never happened
