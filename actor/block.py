@@ -67,6 +67,7 @@ LOOP_STATS: tuple[tuple[str, bool], ...] = (
     *((f"weights_copy_{q}_ms", False) for q in ("mean", "max", "last")),
     ("weights_generation", True),
     ("weights_refused_arch", True),
+    ("weights_refused_non_finite", True),
     ("weights_build_ms", False),
     ("stats_thread_ms_max", False),
     ("stats_thread_ms_mean", False),

@@ -75,6 +75,8 @@ class SharedWeightsFeeder(WeightsFeeder):
         self.out = out
         super().__init__(transport, run, out, *args, **kw)
 
+    PROBES = False  # the loop tries each policy after its copy (`SharedPolicySlot.take`)
+
     def _deliver(self, w: Weights, iteration: int, t_ns: int | None) -> None:
         before = self.out.generation
         gen = self.out.write(

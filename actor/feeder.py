@@ -58,6 +58,7 @@ class WeightsFeeder:
         self.received = 0
         self.stale = 0
         self.unfit = 0
+        self.non_finite = 0  # versions refused: their policy's output is not finite
         self.failed = 0
         self._pool: list[Agent] = []
         self._pool_arch: tuple = ()
@@ -116,11 +117,18 @@ class WeightsFeeder:
         self._deliver(w, iteration, got.env.t_ns if timed else None)
         self.version = w.version
 
+    PROBES = True  # this feeder tries each policy (`_deliver`); the bus's leaves it to the loop
+
     def _deliver(self, w: Weights, iteration: int, t_ns: int | None) -> None:
         """Offer an Agent holding `w` to the slot (the in-process path)."""
         from ppor.actor.loop import PolicyHandle
+        from ppor.policy.weights import acts_finitely
 
         agent = self._agent_with(w)
+        if not acts_finitely(agent):
+            self.non_finite += 1
+            log.error("weights v%d refused: the policy's output is not finite", w.version)
+            return
         self.slot.offer(PolicyHandle(agent, w.version, iteration, t_ns))
 
     def _agent_with(self, w: Weights) -> Agent:
@@ -147,6 +155,7 @@ class WeightsFeeder:
             "weights_received": self.received,
             "weights_stale": self.stale,
             "weights_unfit": self.unfit,
+            **({"weights_refused_non_finite": self.non_finite} if self.PROBES else {}),
         }
 
     def close(self) -> None:

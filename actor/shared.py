@@ -53,7 +53,7 @@ from ppor.errors import PporError
 from ppor.ipc.segment import Segment
 from ppor.ipc.spawn import bare_main
 from ppor.policy.architecture import architecture_of
-from ppor.policy.weights import ActingPolicy, build_policy
+from ppor.policy.weights import ActingPolicy, acts_finitely, build_policy
 
 log = logging.getLogger("ppor.actor")
 
@@ -94,6 +94,7 @@ class SharedPolicySlot:
         self.copy_ns_max = 0
         self.copy_ns_last = 0
         self.refused_arch = 0
+        self.refused_non_finite = 0
         self.build_ms = float("nan")
 
     def take(self) -> PolicyHandle | None:
@@ -117,8 +118,12 @@ class SharedPolicySlot:
         with torch.no_grad():  # one copy: the parameters are views of the flat tensor
             self._flat[self._next].copy_(torch.from_numpy(f["params"]))
         agent.normalizer.load_arrays(f["norm_mean"], f["norm_var"], f["norm_count"])
-        self._next ^= 1
         self._version = f["version"]
+        if not acts_finitely(agent):  # the spare is overwritten by the next version
+            self.refused_non_finite += 1
+            log.error("weights v%d refused: the policy's output is not finite", f["version"])
+            return None
+        self._next ^= 1
         ns = time.perf_counter_ns() - t0
         self.copies += 1
         self.copy_ns_total += ns
@@ -192,6 +197,7 @@ class SharedPolicySlot:
             "weights_copies": self.copies,
             "weights_generation": self._gen,
             "weights_refused_arch": self.refused_arch,
+            "weights_refused_non_finite": self.refused_non_finite,
             "weights_build_ms": self.build_ms,
         }
         if self.copies:

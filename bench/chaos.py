@@ -17,7 +17,9 @@ stopped cleanly and the audit compares:
   previous row's plus the steps its iteration made (rows after a gap in iteration numbers
   are not checked, and counted), and every restart said ``resumed at``;
 - the actor's cycles around each kill of the learner or the replay server (1 s before it
-  to 5 s after the restart): overruns, and time held (backpressure, weights, lockstep);
+  to 5 s after the restart): overruns, and time held (backpressure, weights, lockstep), in
+  one actor session that was acting when the window opened (else the kill is counted as
+  unmeasured: a just-restarted actor's wait for its first weights is not the kill's cost);
 - processes that exited without being killed (crashes).
 """
 
@@ -100,11 +102,14 @@ class StatsLog:
 
 def cycles_missed(stats: list[dict[str, Any]], dt: float) -> dict[str, float]:
     """Overruns and held time within one window of one actor session's Stats."""
+    nan = {"overruns": float("nan"), "held_s": float("nan"), "missed": float("nan")}
     if len(stats) < 2:
-        return {"overruns": float("nan"), "held_s": float("nan"), "missed": float("nan")}
+        return nan
     a, b = stats[0], stats[-1]
+    if not (a.get("steps") or 0):  # a session still starting: its first wait is not ours
+        return nan
     if (b.get("cycles") or 0) < (a.get("cycles") or 0):  # another session: not comparable
-        return {"overruns": float("nan"), "held_s": float("nan"), "missed": float("nan")}
+        return nan
     over = float((b.get("overruns") or 0) - (a.get("overruns") or 0))
     held = sum(float((b.get(k) or 0.0) - (a.get(k) or 0.0)) for k in HELD)
     return {"overruns": over, "held_s": held, "missed": over + np.ceil(held / dt - 1e-9)}
@@ -278,6 +283,8 @@ def run_campaign(
         kill_rows.append({**dataclasses.asdict(k), **cost})
         r = per_role[k.role]
         r["kills"] += 1
+        if k.role != "actor" and cost["missed"] != cost["missed"]:
+            r["unmeasured"] += 1
         for key in ("overruns", "held_s", "missed"):
             if cost[key] == cost[key]:
                 r[f"cycles_{key}"] += cost[key]
@@ -297,6 +304,8 @@ def run_campaign(
             for r in ("learner", "replay")
             for what in ("missed", "overruns", "held_s")
         },
+        # kills whose window had no acting actor session throughout (one just restarted)
+        **{f"{r}_kills_unmeasured": int(per_role[r]["unmeasured"]) for r in ("learner", "replay")},
         **rows_audit,
         **learner_audit,
         "learner_resumes_said": learner_log.count("resumed at iteration"),

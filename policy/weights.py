@@ -112,3 +112,30 @@ def weights_to_agent(w: Weights) -> ActingPolicy:
     load_weights(agent, w)
     agent.eval()
     return agent
+
+
+def _probe_rows(obs_dim: int) -> torch.Tensor:
+    """Observations a policy is tried on before it may act: the origin, ±3 in every
+    coordinate, and two seeded draws of scale 10 (past the normaliser's clip)."""
+    g = torch.Generator().manual_seed(0)
+    rows = [torch.zeros(obs_dim), torch.full((obs_dim,), 3.0), torch.full((obs_dim,), -3.0)]
+    rows += list(10.0 * torch.randn((2, obs_dim), generator=g))
+    return torch.stack(rows)
+
+
+_PROBES: dict[int, torch.Tensor] = {}
+
+
+@torch.no_grad()
+def acts_finitely(policy: ActingPolicy) -> bool:
+    """Whether the policy's action distribution is finite on the probe observations: weights
+    whose parameters are finite can still overflow (a log-std of 100, a 1e30 weight), and
+    such a policy must be refused, never act (one batched forward, about 0.1 ms)."""
+    x = _PROBES.get(policy.obs_dim)
+    if x is None:
+        x = _PROBES[policy.obs_dim] = _probe_rows(policy.obs_dim)
+    if isinstance(policy, SACActingPolicy):
+        mu, log_std = policy.actor.dist(x)
+    else:
+        mu, log_std = policy.pi.dist(policy.normalizer(x))
+    return bool(torch.isfinite(mu).all() and torch.isfinite(log_std.double().exp()).all())

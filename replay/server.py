@@ -33,8 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ppor.policy.architecture import architecture_of
 from ppor.policy.evaluation import evaluate_buffer
-from ppor.policy.weights import load_weights, weights_to_agent
+from ppor.policy.weights import acts_finitely, load_weights, weights_to_agent
 from ppor.protocol import keys
 from ppor.protocol.messages import (
     CONTROL_REPLAY_WINDOW,
@@ -318,11 +319,15 @@ class ReplayServer:
             if self.snapshot is not None and w.version <= self.snapshot.version:
                 continue
             try:
+                if architecture_of(w).family != "ppo":
+                    raise ValueError("not PPO weights: this server recomputes R for PPO")
                 rc, scale = self._recompute_settings(w)
                 if self._agent is None:
                     self._agent = weights_to_agent(w)
                 else:
                     load_weights(self._agent, w)
+                if not acts_finitely(self._agent):
+                    raise ValueError("the policy's output is not finite")
             except ValueError as exc:
                 log.error("weights v%d refused: %s", w.version, exc)
                 self.counters["weights_refused"] += 1
@@ -331,9 +336,14 @@ class ReplayServer:
                 if len(self.buffer) == 0:
                     continue
                 flat, ages = self.buffer.flat(), self.buffer.ages()
-            snap = build_snapshot(
-                flat, ages, partial(evaluate_buffer, self._agent), rc, w.version, scale
-            )
+            try:
+                snap = build_snapshot(
+                    flat, ages, partial(evaluate_buffer, self._agent), rc, w.version, scale
+                )
+            except Exception:  # a bug here must not end the recompute thread
+                log.exception("recompute with weights v%d failed", w.version)
+                self.counters["recompute_errors"] += 1
+                continue
             self.snapshot = snap  # atomic swap: handlers see the old or the new one, whole
             self.last_recompute_ms = 1e3 * snap.seconds
             self.counters["recomputes"] += 1

@@ -147,9 +147,15 @@ def test_weights_are_decoded_in_the_bus_process_not_the_loops(
         version = 0
         deadline = time.monotonic() + 90
         while p.poll() is None and time.monotonic() < deadline:
-            if version < len(big):  # one every half second, while the loop cycles too
-                hub.t.publish(keys.weights(RUN), big[version], block=True)
-                version += 1
+            # one every half second while the loop cycles, however long the actor takes to
+            # start (on a loaded machine, longer than the first 30 versions take)
+            payload = (
+                big[version]
+                if version < len(big)
+                else hub.learner.encode(agent_to_weights(agent, version, iteration=version))
+            )
+            hub.t.publish(keys.weights(RUN), payload, block=True)
+            version += 1
             hub.poll()
             for c in hub.received:
                 hub.ack(seqs=[c.chunk_seq])

@@ -247,7 +247,7 @@ def _write_versions(name: str, manifest: list, n: int) -> None:
     meta = {"hidden": "64,64", "state_std": False}
     d = block.obs_dim
     for v in range(1, n + 1):
-        x = float(v)
+        x = v / 8.0  # exact in float32; a policy whose log-std stays below exp's overflow
         out.write(v, v, v, v, meta, _params(manifest, x), np.full(d, x), np.full(d, x), x)
         if v % 4 == 0:
             time.sleep(0.0005)  # some versions land mid-copy, some between takes
@@ -270,13 +270,13 @@ def test_the_weights_double_buffer_never_yields_a_torn_parameter_set() -> None:
             got = seg.record.read() if seg is not None else None
             if got is not None:  # the record itself, copied while the writer writes
                 f = seg.unpack(got[1])
-                x = float(f["version"])
+                x = f["version"] / 8.0
                 assert bool((f["params"] == x).all() and (f["norm_mean"] == x).all()), x
                 raw += 1
             h = slot.take()
             if h is None:
                 continue
-            v = float(h.version)
+            v = h.version / 8.0
             flat = torch.cat([p.detach().reshape(-1) for p in h.agent.parameters()])
             assert bool((flat == v).all()), f"torn: v{h.version} holds {flat.unique()[:5]}"
             norm = h.agent.normalizer
@@ -323,6 +323,35 @@ def test_another_architecture_is_a_new_generation_and_unfit_ones_are_refused() -
         out.write(4, 4, 5, 0, {"hidden": "64,64"}, _params(m64, 4.0), np.zeros(d), np.ones(d), 1.0)
         h = slot.take()
         assert h is not None and h.version == 4
+    finally:
+        slot.close()
+        out.close()
+        block.close()
+
+
+def test_weights_whose_policy_overflows_are_refused_and_the_loop_keeps_its_policy() -> None:
+    block = ActorBlock.create(8, 2, ring_rows=16)
+    out = WeightsOut(block)
+    slot = SharedPolicySlot(block)
+    d, meta = 8, {"hidden": "64,64"}
+    try:
+        torch.manual_seed(0)
+        good = {k: p.detach().numpy().copy() for k, p in Agent(8, 2).named_parameters()}
+        out.write(1, 1, None, 0, meta, good, np.zeros(d), np.ones(d), 1.0)
+        first = slot.take()
+        assert first is not None and first.version == 1
+        # finite parameters whose policy is not: a log-std of 800 (exp overflows), and a
+        # mean layer of 3e38 (its sum overflows float32)
+        for v, name, value in ((2, "pi.log_std", 800.0), (3, "pi.mean_net.4.weight", 3e38)):
+            bad = {**good, name: np.full_like(good[name], value)}
+            out.write(v, v, None, 0, meta, bad, np.zeros(d), np.ones(d), 1.0)
+            assert slot.take() is None
+        assert slot.stats()["weights_refused_non_finite"] == 2
+        a, logp = first.agent.act(np.zeros(8, np.float32), np.random.default_rng(0))
+        assert np.isfinite(a).all() and np.isfinite(logp)  # the policy it had is untouched
+        out.write(4, 4, None, 0, meta, good, np.zeros(d), np.ones(d), 1.0)
+        h = slot.take()
+        assert h is not None and h.version == 4 and h.agent is not first.agent
     finally:
         slot.close()
         out.close()
