@@ -61,11 +61,15 @@ def open_transport(
             if "bad zenoh config" in str(exc):
                 raise PporError(str(exc)) from None
             if "listener" in str(exc).lower():
-                # Our own endpoint cannot be bound: waiting will not help.
-                why = "address in use" if "in use" in str(exc) else str(exc).split(" at ")[0]
+                # Our own endpoint cannot be bound (or its TLS set-up fails): waiting will
+                # not help.
+                if "in use" in str(exc):
+                    why = "address in use (another ppor or zenoh process on that port?)"
+                else:
+                    why = str(exc).split(" at ")[0].removeprefix("cannot open zenoh session: ")
                 raise PporError(
                     f"{what}: cannot listen on {', '.join(lst or ['the config file endpoints'])}:"
-                    f" {why} (another ppor or zenoh process on that port?)"
+                    f" {why}"
                 ) from None
             hub = con or f"the endpoints of {config_file}"
             if deadline is not None and time.monotonic() > deadline:

@@ -43,6 +43,21 @@ DEFAULT_PORT = 7447
 DEFAULT_ENDPOINT = f"tcp/127.0.0.1:{DEFAULT_PORT}"
 MODES = ("peer", "client", "router")
 
+# Every file a zenoh config can name for TLS or authentication (zenoh 1.x keys). Zenoh
+# reports a missing one without its name, and a client or peer only retries, so they are
+# checked here first.
+CREDENTIAL_FILES = (
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/connect_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/auth/usrpwd/dictionary_file",
+    "transport/auth/pubkey/public_key_file",
+    "transport/auth/pubkey/private_key_file",
+    "transport/auth/pubkey/known_keys_file",
+)
+
 
 class TransportError(RuntimeError):
     """The transport is closed, or zenoh refused an operation (bad key, bad config)."""
@@ -199,9 +214,11 @@ def make_config(
     """
     if mode is not None and mode not in MODES:
         raise TransportError(f"zenoh mode {mode!r} must be one of {MODES}")
+    in_file = config_file is not None  # an error's line and column are the file's
     try:
         if config_file is not None:
             cfg = zenoh.Config.from_file(config_file)
+            in_file = False
             if mode is not None:
                 cfg.insert_json5("mode", json.dumps(mode))
         else:
@@ -220,7 +237,13 @@ def make_config(
             cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
     except zenoh.ZError as e:
         where = f" in {config_file}" if config_file else ""
-        raise TransportError(f"bad zenoh config{where}: {zenoh_reason(e)}") from e
+        raise TransportError(f"bad zenoh config{where}: {zenoh_reason(e, locate=in_file)}") from e
+    unreadable = unreadable_credential_files(cfg)
+    if unreadable:
+        raise TransportError(
+            f"bad zenoh config in {config_file}: cannot read {'; '.join(unreadable)}"
+            " (docs/two-machines.md says how to make the certificates and the password file)"
+        )
     if mode == "router":
         endpoints = listen_endpoints(cfg)
         wild = [ep for ep in endpoints if re.search(r"/(0\.0\.0\.0|\[::\]):", ep)]
@@ -234,19 +257,55 @@ def make_config(
     return cfg
 
 
+def unreadable_credential_files(cfg: zenoh.Config) -> list[str]:
+    """`key path (why)` for each certificate, key or password file `cfg` names but this
+    process cannot read (paths relative to the working directory, as zenoh reads them)."""
+    out = []
+    for key in CREDENTIAL_FILES:
+        path = json.loads(cfg.get_json(key))
+        if not isinstance(path, str):
+            continue
+        try:
+            with open(path, "rb"):
+                pass
+        except OSError as e:
+            why = (e.strerror or type(e).__name__).lower()
+            out.append(f"{key.replace('/', '.')} {path} ({why})")
+    return out
+
+
+def uses_credentials(cfg: zenoh.Config) -> bool:
+    """Whether `cfg` sets TLS certificates or user/password or public-key authentication."""
+    return any(json.loads(cfg.get_json(key)) is not None for key in CREDENTIAL_FILES) or (
+        json.loads(cfg.get_json("transport/auth/usrpwd/user")) is not None
+    )
+
+
 def listen_endpoints(cfg: zenoh.Config) -> list[str]:
     """The endpoints `cfg` listens on; [] where it leaves them to zenoh's per-mode default."""
     value = json.loads(cfg.get_json("listen/endpoints"))
     return [str(ep) for ep in value] if isinstance(value, list) else []
 
 
-def zenoh_reason(e: BaseException) -> str:
-    """zenoh's error text without the Rust source locations it appends (`at /…/x.rs:12.`),
-    and a JSON5 error's message without the Rust debug form around it
-    (`Json5Err(Message { msg: "…", location: … })`)."""
+def zenoh_reason(e: BaseException, *, locate: bool = False) -> str:
+    """zenoh's error text on one line, without the Rust source locations it appends
+    (`at /…/x.rs:12.`) and without the Rust debug form around a config error's message
+    (`Json5Err(Message { msg: "…", location: … })`, or a syntax error's caret drawing):
+    the message, and with `locate` (the error is a config file's) where zenoh says."""
     text = re.sub(r"\s+at /\S+\.rs:\d+\.?", "", str(e)).strip()
-    inner = re.search(r'Json5Err\(Message \{ msg: "(.*?)", location', text)
-    return inner.group(1) if inner else text
+    debug = re.search(
+        r'Message \{ msg: "(.*?)", location: (?:Some\(Location \{ line: (\d+), column: (\d+))?',
+        text,
+    )
+    syntax = re.search(r"-->\s*(\d+):(\d+)\s.*=\s*(.+)$", text, re.DOTALL)
+    if debug:
+        msg, line, column = debug.groups()
+    elif syntax:
+        line, column, msg = syntax.groups()
+    else:
+        return " ".join(text.split())
+    where = f" (line {line}, column {column})" if line and locate else ""
+    return " ".join(msg.split()) + where
 
 
 class ZenohTransport(Transport):
@@ -270,7 +329,11 @@ class ZenohTransport(Transport):
         try:
             return cls(zenoh.open(cfg))
         except zenoh.ZError as e:
-            raise TransportError(f"cannot open zenoh session: {zenoh_reason(e)}") from e
+            why = zenoh_reason(e)
+            if "Unable to connect" in why and uses_credentials(cfg):
+                # zenoh says nothing else when the hub refuses a certificate or password
+                why += " (or the hub refused this config's certificate, user or password)"
+            raise TransportError(f"cannot open zenoh session: {why}") from e
 
     def publish(self, key: str, payload: bytes, *, block: bool = False) -> None:
         self._ensure_open()

@@ -378,3 +378,19 @@ def test_a_malformed_endpoint_is_refused_with_zenohs_message_only() -> None:
     assert text.startswith("bad zenoh config: Endpoints must be of the form")
     assert text.endswith(": nonsense")
     assert "Json5Err" not in text and "location" not in text
+
+
+def test_a_config_file_error_is_one_line_with_its_place(tmp_path: Path) -> None:
+    """Zenoh draws a syntax error over several lines and wraps a schema error in Rust debug
+    text; the user gets the message and where in the file, on one line."""
+    cases = {
+        '{ mode: "client", }  }': "expected EOI (line 1, column 22)",
+        '{\n  transport: { auth: { usrpwd2: {} } } }': "unknown field `usrpwd2`, expected "
+        "`usrpwd` or `pubkey` (line 2, column 24)",
+    }
+    for i, (text, reason) in enumerate(cases.items()):
+        f = tmp_path / f"bad{i}.json5"
+        f.write_text(text)
+        with pytest.raises(TransportError) as err:
+            make_config(config_file=str(f))
+        assert str(err.value) == f"bad zenoh config in {f}: {reason}"
