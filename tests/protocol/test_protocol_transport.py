@@ -385,7 +385,7 @@ def test_a_config_file_error_is_one_line_with_its_place(tmp_path: Path) -> None:
     text; the user gets the message and where in the file, on one line."""
     cases = {
         '{ mode: "client", }  }': "expected EOI (line 1, column 22)",
-        '{\n  transport: { auth: { usrpwd2: {} } } }': "unknown field `usrpwd2`, expected "
+        "{\n  transport: { auth: { usrpwd2: {} } } }": "unknown field `usrpwd2`, expected "
         "`usrpwd` or `pubkey` (line 2, column 24)",
     }
     for i, (text, reason) in enumerate(cases.items()):
