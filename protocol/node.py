@@ -75,7 +75,10 @@ def open_transport(
             if deadline is not None and time.monotonic() > deadline:
                 raise PporError(f"{what}: cannot reach the zenoh hub at {hub}: {exc}") from None
             if first:
-                log.info("%s: waiting for the zenoh hub at %s ...", what, hub)
+                # zenoh tells no refused certificate or password from a hub not up yet
+                maybe = " (or it refuses our certificate, user or password)"
+                hint = maybe if "refused this config" in str(exc) else ""
+                log.info("%s: waiting for the zenoh hub at %s%s ...", what, hub, hint)
                 first = False
             if stop is not None:
                 if stop.wait(every_s):
