@@ -3,7 +3,8 @@
 - nothing listens beyond loopback and nothing scouts unless a config file says so;
 - the TLS + user/password example configs (``config/zenoh-tls-*.json5``) work, and a client
   without the credentials can neither publish to a run nor read from it;
-- a bad credentials file is one clear line, at once.
+- a bad credentials file is one clear line, at once;
+- every key is namespaced by run id: two runs on one hub never see each other.
 """
 
 from __future__ import annotations
@@ -43,7 +44,13 @@ from ppor.protocol.messages import (
     Weights,
 )
 from ppor.protocol.node import open_transport
-from ppor.protocol.transport import TransportError, ZenohTransport, free_port, make_config
+from ppor.protocol.transport import (
+    TransportError,
+    ZenohTransport,
+    free_port,
+    loopback_endpoint,
+    make_config,
+)
 from ppor.replay.store import ChunkLog
 
 PROBE = Path(__file__).with_name("exposure_probe.py")
@@ -326,3 +333,86 @@ def test_tls_and_passwords_keep_clients_without_credentials_out(tmp_path: Path) 
         if me is not None:
             me.close()
         procs.kill_all()
+
+
+# --------------------------------------------------------------------------------------
+# run ids
+
+
+@pytest.mark.slow  # six processes start
+def test_two_runs_on_one_hub_never_see_each_other(tmp_path: Path) -> None:
+    """Two complete runs (replay server, learner, actor each) are clients of one router.
+    Run B's learner goes three times as far as run A's, so weights of B applied by A's actor
+    would show in its version; and since every message carries its run id, one of the other
+    run that reached any process would be refused and counted. Run B's id extends run A's,
+    so a key that matched by prefix would mix them."""
+    ep = loopback_endpoint(free_port())
+    u = uuid.uuid4().hex[:6]
+    runs = {f"two-{u}": ("ua", 1), f"two-{u}-b": ("ub", 3)}  # run: (actor id, iterations)
+    hub = ZenohTransport.open(listen=[ep], mode="router")  # as `ppor run` opens its router
+    procs = Procs(tmp_path / "logs")
+    watches = {run: RunWatch(hub, run) for run in runs}
+    heard: dict[str, list[tuple[str, str, str]]] = {run: [] for run in runs}
+
+    def hear(run: str) -> Callable[[str, bytes], None]:
+        rx = Receiver(None)  # any schema, any run: the envelope says whose it is
+
+        def on(key: str, payload: bytes) -> None:
+            got = rx.receive(payload, key)
+            if got is not None:
+                heard[run].append((got.env.run, got.env.sender, key))
+
+        return on
+
+    for run in runs:
+        hub.subscribe(keys.everything(run), hear(run))
+    try:
+        for run in runs:
+            d = ["--connect", ep, "--run", run, "--run-dir", str(tmp_path / run)]
+            procs.start(f"replay-{run}", ["replay", *d, "--batch-size", "200", "--no-fsync"])
+        for run, (actor_id, iterations) in runs.items():
+            d = ["--connect", ep, "--run", run, "--run-dir", str(tmp_path / run)]
+            procs.wait_line(f"replay-{run}", "replay server up", 90)
+            procs.start(f"learner-{run}", ["learner", *d, *TINY,
+                                           "--steps", str(200 * iterations)])  # fmt: skip
+            procs.start(f"actor-{run}", ["actor", "--env", "ur5-sim", "--clock", "fast", *d,
+                                         "--actor-id", actor_id, "--flush", "2"])  # fmt: skip
+        last = {}
+        for run in runs:
+            assert procs.wait_exit(f"learner-{run}", 300) == 0, procs.tails()
+            w = watches[run]
+            assert w.weights, f"no weights of {run} heard"
+            last[run] = Receiver(Weights, run=run).receive(w.weights[-1]).msg.version
+        a, b = list(runs)
+        assert last[a] < last[b], last
+        for run, (actor_id, _) in runs.items():
+            w = watches[run]
+            w.wait(lambda w=w, run=run, actor_id=actor_id: w.value("actor", actor_id,
+                   "policy_version") == last[run], 60, f"{run}'s last weights")  # fmt: skip
+            # no process of either run was ever handed a message of the other run
+            assert w.value("actor", actor_id, "refused") == 0, w.stats
+            assert w.value("replay", "replay", "refused") == 0, w.stats
+            assert w.value("replay", "replay", "chunks_accepted") > 0, w.stats
+        # on each run's keys, only that run's messages, from its own processes
+        for run, (actor_id, _) in runs.items():
+            runs_heard = collections.Counter(r for r, _, _ in heard[run])
+            assert runs_heard and set(runs_heard) == {run}, runs_heard
+            senders = {sender for _, sender, _ in heard[run]}
+            assert senders == {"replay/replay", "learner/learner", f"actor/{actor_id}"}, senders
+            stats_of = {sender for _, sender, key in heard[run] if "/stats/" in key}
+            assert stats_of == senders, stats_of
+        for run in runs:
+            for role in ("actor", "replay"):
+                assert procs.stop(f"{role}-{run}") == 0, procs.tails()
+        # each replay server stored its own actor's chunks only
+        for run, (actor_id, _) in runs.items():
+            log = ChunkLog(tmp_path / run / "replay" / "chunks.log")
+            stored = collections.Counter(
+                Receiver(RolloutChunk, run=run).receive(p).msg.actor_id for p in log.replay()
+            )
+            assert set(stored) == {actor_id} and stored[actor_id] > 0, (run, stored)
+    finally:
+        for w in watches.values():
+            w.close()
+        procs.kill_all()
+        hub.close()
