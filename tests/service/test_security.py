@@ -34,6 +34,7 @@ from security_support import (
 )
 
 from ppor.protocol import keys
+from ppor.protocol.chunk_log import ChunkLog
 from ppor.protocol.messages import (
     BatchRequest,
     Encoder,
@@ -51,7 +52,6 @@ from ppor.protocol.transport import (
     loopback_endpoint,
     make_config,
 )
-from ppor.replay.store import ChunkLog
 
 PROBE = Path(__file__).with_name("exposure_probe.py")
 
