@@ -98,7 +98,7 @@ def bench_ur5_link(
 
 def register(bench: typer.Typer) -> None:
     """Add every benchmark to the ``bench`` group."""
-    from ppor.bench import chaos, ess, learner, recompute, service
+    from ppor.bench import chaos, ess, fuzz, learner, recompute, service
 
     bench.command("recompute", help="Time the full recompute of ρ, λ'-returns and V-trace.")(
         recompute.command
@@ -115,6 +115,9 @@ def register(bench: typer.Typer) -> None:
     bench.command(
         "chaos", help="Kill -9 the service's processes at random; audit rows, batches, resumes."
     )(chaos.command)
+    bench.command("fuzz", help="Bad input on every key of a live run: crashes, applied, refusals.")(
+        fuzz.command
+    )
     bench.command("env")(bench_env)
     bench.command("floor")(bench_floor)
     bench.command("ur5-link")(bench_ur5_link)
