@@ -98,7 +98,7 @@ def bench_ur5_link(
 
 def register(bench: typer.Typer) -> None:
     """Add every benchmark to the ``bench`` group."""
-    from ppor.bench import chaos, ess, fuzz, learner, recompute, service
+    from ppor.bench import chaos, ess, fuzz, learner, partition, recompute, service
 
     bench.command("recompute", help="Time the full recompute of ρ, λ'-returns and V-trace.")(
         recompute.command
@@ -117,6 +117,9 @@ def register(bench: typer.Typer) -> None:
     )(chaos.command)
     bench.command("fuzz", help="Bad input on every key of a live run: crashes, applied, refusals.")(
         fuzz.command
+    )
+    bench.command("partition", help="Cut the actor off its hub for a while, heal: what it cost.")(
+        partition.command
     )
     bench.command("env")(bench_env)
     bench.command("floor")(bench_floor)

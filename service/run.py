@@ -47,6 +47,7 @@ class ServicePlan:
     actors: int = 1
     run: str = ""
     batch_size: int | None = None  # None: the preset's
+    actor_connect: str | None = None  # where the actors reach the hub (default: endpoint)
     extra_learner: list[str] = field(default_factory=list)
     extra_actor: list[str] = field(default_factory=list)
 
@@ -116,9 +117,11 @@ def child_commands(plan: ServicePlan, batch_size: int) -> dict[str, list[str]]:
         "learner": _cmd(*learner),
     }
     for i, aid in enumerate(plan.actor_ids):
+        actor_bus = ["--run", plan.run, "--connect", plan.actor_connect or plan.endpoint]
         actor = [
             "actor", "--robot", "sim", "--env", plan.env, "--clock", plan.clock,
-            "--seed", str(plan.seed + i), "--actor-id", aid, "--run-dir", str(plan.out), *bus,
+            "--seed", str(plan.seed + i), "--actor-id", aid, "--run-dir", str(plan.out),
+            *actor_bus,
         ]  # fmt: skip
         if plan.lockstep:
             actor += ["--lockstep-batch", str(plan.lockstep_batch(plan.batch_size or batch_size))]
