@@ -135,7 +135,7 @@ class LearnerSpec:
     total_steps: int
     seed: int
     run_dir: Path
-    max_policy_lag: int | None = None  # iterations; older batches skip the on-policy stage
+    max_policy_lag: int | None = None  # iterations; older rows sit out the on-policy stage
     env: str = ""  # for config.json: what `ppor eval` rebuilds the env from
     preset: str = ""
 
@@ -276,10 +276,14 @@ class LearnerProcess:
     def iterate(self, msg: OnPolicyBatch) -> dict[str, Any]:
         batch = batch_from_message(msg)
         per_iteration = 2 if self.cfg.variant == "replay" else 1
-        lag = (self.version - int(batch.policy_version.min())) // per_iteration
-        # A batch acted by a policy more than max_policy_lag iterations old still enters the
-        # replay buffer, but is not trained on as if it were on-policy.
-        skip_on = self.spec.max_policy_lag is not None and lag > self.spec.max_policy_lag
+        lag = row_policy_lag(self.version, batch.policy_version, per_iteration)
+        # Rows acted by a policy more than max_policy_lag iterations old are in the replay
+        # buffer already (the server keeps every row), but are not trained on as if they
+        # were on-policy; the batch's other rows are.
+        too_old = lag > self.spec.max_policy_lag if self.spec.max_policy_lag is not None else None
+        young = None if too_old is None else ~too_old
+        n_on = len(batch) if young is None else int(young.sum())
+        skip_on = young is not None and n_on < self.cfg.minibatch_size
 
         def replay_ready() -> tuple[RemoteReplaySource, dict[str, float]]:
             # The server holds R: publish the on-policy stage's weights, and wait until the
@@ -299,12 +303,17 @@ class LearnerProcess:
             self.cfg,
             self.gen,
             replay_ready,
-            train_on_policy=not skip_on,
+            on_policy_rows=young,
             progress=progress,
         )
-        stats.update(policy_lag=lag, on_policy_skipped=int(skip_on))
+        stats.update(
+            policy_lag=int(lag.max()),
+            policy_lag_mean=float(lag.mean()),
+            rows_too_old=0 if too_old is None else int(too_old.sum()),
+            on_policy_skipped=int(skip_on),
+        )
         if not skip_on:
-            self.updates += self.cfg.on_epochs * (len(batch) // self.cfg.minibatch_size)
+            self.updates += self.cfg.on_epochs * (n_on // self.cfg.minibatch_size)
         if self.cfg.variant == "replay":
             self.updates += 2 * int(stats["off_epochs_run"]) * self.cfg.minibatches_per_off_epoch
         self.iteration += 1
@@ -388,6 +397,15 @@ class LearnerProcess:
         self.progress.close()
         self.node.publish_stats()
         self.node.close()
+
+
+def row_policy_lag(version: int, policy_version: np.ndarray, per_iteration: int) -> np.ndarray:
+    """Per row, how many learner iterations older than ``version`` (the learner's newest
+    weights) the weights that acted it are; ``per_iteration`` versions make an iteration.
+    A row acted by weights this learner has not reached (published by an earlier session
+    after its last checkpoint) counts as lag 0, not as negative."""
+    diff = int(version) - np.asarray(policy_version, dtype=np.int64)
+    return np.maximum(diff, 0) // per_iteration
 
 
 def _plain(v: Any) -> Any:

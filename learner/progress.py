@@ -23,7 +23,9 @@ PROGRESS_FIELDS = [
     "off_clip_fraction", "ess_frac_policy", "ess_frac_value", "off_epochs_run", "log_std",
     "lr", "reward_scale", "recompute_ms", "iteration_s", "steps_per_s", "wall_s",
 ]  # fmt: skip
-SERVICE_FIELDS = ["version", "batch", "policy_lag", "on_policy_skipped"]
+SERVICE_FIELDS = [
+    "version", "batch", "policy_lag", "policy_lag_mean", "rows_too_old", "on_policy_skipped",
+]  # fmt: skip
 
 
 class ProgressLog:

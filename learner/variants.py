@@ -28,9 +28,20 @@ def _t(x: np.ndarray) -> torch.Tensor:
 
 
 def on_policy_stage(
-    updater: PPOUpdater, batch: Batch, cfg: PPOConfig, gen: torch.Generator
+    updater: PPOUpdater,
+    batch: Batch,
+    cfg: PPOConfig,
+    gen: torch.Generator,
+    rows: np.ndarray | None = None,
 ) -> dict[str, float]:
-    """Standard PPO over the newest batch: GAE(λ), ratio π_θ/μ, shuffled minibatches."""
+    """Standard PPO over the newest batch: GAE(λ), ratio π_θ/μ, shuffled minibatches.
+
+    ``rows`` (a boolean mask, default every row) picks the rows the minibatches are drawn
+    from. GAE still runs over the whole contiguous batch, so a masked-out row (acted by
+    weights too old to count as on-policy) keeps its place in its neighbours' returns.
+    Minibatches are whole: the masked rows' remainder beyond a multiple of the minibatch
+    size sits out the epoch, as the batch's own remainder does.
+    """
     agent = updater.agent
     values = agent.value(batch.obs).astype(np.float64)
     end_values = agent.value(batch.next_obs[batch.seg_end]).astype(np.float64)
@@ -49,11 +60,14 @@ def on_policy_stage(
     actions, logp_old = _t(batch.actions), _t(batch.logp_mu)
     adv_t, ret_t, v_old = _t(adv), _t(ret), _t(values)
     stats = StatAccumulator()
-    n, m = len(batch), cfg.minibatch_size
+    pool = None if rows is None else torch.from_numpy(np.flatnonzero(rows))
+    n, m = (len(batch) if pool is None else len(pool)), cfg.minibatch_size
     fields = (obs_n, actions, logp_old, adv_t, ret_t, v_old)
     for _ in range(cfg.on_epochs):
         # Shuffle once per epoch; each minibatch is then a view, not a gather.
         perm = torch.randperm(n, generator=gen)
+        if pool is not None:
+            perm = pool[perm]
         shuffled = [f[perm] for f in fields]
         for start in range(0, n - m + 1, m):
             updater.step(Minibatch(*(f[start : start + m] for f in shuffled)), stats)
@@ -170,7 +184,7 @@ def iterate(
     cfg: PPOConfig,
     gen: torch.Generator,
     replay_ready: ReplayReady,
-    train_on_policy: bool = True,
+    on_policy_rows: np.ndarray | None = None,
     progress: float = 0.0,
 ) -> dict[str, float]:
     """One iteration of Algorithm 2 (of PPO, without the off-policy stage).
@@ -178,10 +192,15 @@ def iterate(
     The normalisers take in the batch, the on-policy stage runs, then ``replay_ready`` puts
     the batch in R and has R recomputed with the updated networks (in process, or by the
     replay server) and returns the source to draw from, with its own statistics.
-    ``progress`` is the fraction of the run's transitions collected before this batch.
+    ``on_policy_rows`` (a boolean mask, default all) are the rows the on-policy stage
+    trains on; with fewer than one minibatch of them it does not run. Every row of the
+    batch goes to R either way. ``progress`` is the fraction of the run's transitions
+    collected before this batch.
     """
     updater.observe(batch, progress)
-    stats = on_policy_stage(updater, batch, cfg, gen) if train_on_policy else {}
+    stats: dict[str, float] = {}
+    if on_policy_rows is None or np.count_nonzero(on_policy_rows) >= cfg.minibatch_size:
+        stats = on_policy_stage(updater, batch, cfg, gen, on_policy_rows)
     stats["lr"] = updater.opt.lr
     stats["reward_scale"] = updater.reward_scale
     if cfg.variant == "replay":

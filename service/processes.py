@@ -106,7 +106,10 @@ def learner(
     steps: int = typer.Option(150_000, min=1, help="stop after this many transitions"),
     seed: int = typer.Option(0, help="seed of networks and sampling"),
     max_policy_lag: int | None = typer.Option(
-        None, min=0, help="iterations a batch may lag and still get the on-policy stage"
+        None,
+        min=0,
+        help="iterations a row's weights may lag and the row still train on-policy "
+        "(older rows go to the replay buffer only)",
     ),
     resume: bool = typer.Option(False, help="continue from run-dir/learner.pt"),
     run: str = typer.Option(DEFAULT_RUN, help=RUN_HELP),
