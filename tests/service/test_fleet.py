@@ -13,12 +13,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from service_support import SMALL, StatsWatch, learner_rows, plan
 
+from ppor.policy.networks import Agent
+from ppor.policy.weights import agent_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import BatchRequest, Encoder, OnPolicyBatch, Receiver, RolloutChunk
 from ppor.protocol.transport import ZenohTransport, free_port, loopback_endpoint
+from ppor.replay.server import ReplayServer, ReplayServerConfig
 from ppor.replay.store import ChunkLog
+from ppor.replaymath.recompute import RecomputeConfig, recompute_to_meta
 from ppor.replaymath.wire import batch_from_message
 from ppor.service.run import Service, child_commands
 from ppor.service.status import DEAD, LIVE, attach
@@ -134,6 +139,144 @@ def test_lockstep_fleet_fills_each_batch_with_one_block_per_actor_on_one_policy(
     for m in batches:
         assert Counter(np.array(m.actors)[m.actor_index].tolist()) == {"a0": 100, "a1": 100}
         assert len(set(m.policy_version.tolist())) == 1
+
+
+def distinct_agent(seed: int, log_std: float) -> Agent:
+    """A UR5-sim agent of its own: random layers, normaliser statistics and spread."""
+    torch.manual_seed(seed)
+    agent = Agent(8, 2)
+    agent.normalizer.update(np.random.default_rng(seed).normal(0.3, 2.0, (64, 8)))
+    with torch.no_grad():
+        agent.pi.log_std.fill_(log_std)
+    return agent
+
+
+def log_pi(agent: Agent, obs: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """log π(a|s) of raw rows, straight from the policy network."""
+    with torch.no_grad():
+        obs_n = agent.normalizer(torch.from_numpy(obs))
+        return agent.pi.log_prob(obs_n, torch.from_numpy(actions)).double().numpy()
+
+
+def test_a_lagging_actors_rows_are_weighted_by_their_own_rho(tmp_path) -> None:
+    """Lockstep off, two real actor processes on one router: a0 acts 200 steps with
+    weights v1 (agent A), then a1 acts 200 with v5 (agent B), then the learner's weights are
+    v6 (agent C). In the replay server's recompute every stored row has ρ = π_C/μ with its
+    own actor's logged μ: for the lagging a0 that is π_C/π_A, for a1 π_C/π_B. The truncated
+    weights (the policy sampler's ρ capped at 1.5, the value sampler's 8-step trajectory
+    ratio capped at 2, V-trace's min(ρ̄, ρ) and c = λ·min(c̄, ρ)) are checked against a
+    direct computation on the stored rows."""
+    steps, batch = 200, 100
+    p = plan(
+        tmp_path, actors=2, clock="fast", batch_size=batch,
+        extra_actor=["--max-steps", str(steps), "--flush", "30"],
+    )  # fmt: skip
+    rc = RecomputeConfig(policy_rho_clip=1.5)
+    agents = {1: distinct_agent(1, -0.4), 5: distinct_agent(5, 0.1), 6: distinct_agent(6, -0.1)}
+    svc = Service(p, batch, start=False)
+    server_t = ZenohTransport.open(connect=[p.endpoint], mode="client")
+    server = ReplayServer(
+        server_t, p.run, p.out, ReplayServerConfig(batch_size=batch, buffer_size=1000, fsync=False)
+    )
+    enc = Encoder(p.run, "learner/test")
+    latest = [b""]
+    served = svc.hub.queryable(keys.weights_latest(p.run), lambda _q: latest[0])
+
+    def learner_publishes(version: int) -> None:
+        w = agent_to_weights(
+            agents[version], version, iteration=version, stage="final",
+            reward_scale=1.0, recompute=recompute_to_meta(rc),
+        )  # fmt: skip
+        latest[0] = enc.encode(w)
+        svc.hub.publish(keys.weights(p.run), latest[0], block=True)
+
+    try:
+        learner_publishes(1)
+        svc.start("actor-a0")
+        assert svc.procs["actor-a0"].wait(timeout=90) == 0
+        learner_publishes(5)
+        svc.start("actor-a1")
+        assert svc.procs["actor-a1"].wait(timeout=90) == 0
+        learner_publishes(6)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            snap = server.snapshot
+            if snap is not None and snap.version == 6 and len(snap.flat) == 2 * steps:
+                break
+            time.sleep(0.05)
+        assert snap is not None and snap.version == 6 and len(snap.flat) == 2 * steps
+    finally:
+        served.close()
+        server.close()
+        server_t.close()
+        svc.stop_all()
+
+    # the stored rows, in the order they were stored, are the rows of the recompute
+    rx = Receiver(RolloutChunk, run=p.run)
+    chunks = [rx.receive(x).msg for x in ChunkLog(p.out / "replay" / "chunks.log").replay()]
+    actor = np.concatenate([np.full(len(c), c.actor_id) for c in chunks])
+    obs = np.concatenate([c.obs for c in chunks])
+    actions = np.concatenate([c.action for c in chunks])
+    logp_mu = np.concatenate([c.logp_mu for c in chunks]).astype(np.float64)
+    flat = snap.flat
+    np.testing.assert_array_equal(flat.obs, obs)
+    np.testing.assert_array_equal(flat.actions, actions)
+    assert Counter(actor.tolist()) == {"a0": steps, "a1": steps}
+    acted_by = {"a0": 1, "a1": 5}
+    for aid, v in acted_by.items():
+        assert set(flat.policy_version[actor == aid].tolist()) == {v}
+        # each actor logged μ = its own weights' log-prob of what it did
+        mine = actor == aid
+        np.testing.assert_allclose(logp_mu[mine], log_pi(agents[v], obs[mine], actions[mine]),
+                                   atol=1e-4)  # fmt: skip
+
+    res = snap.result
+    log_rho = log_pi(agents[6], obs, actions) - logp_mu
+    np.testing.assert_allclose(res.log_rho, log_rho, atol=1e-4)
+    lag = actor == "a0"
+    # with the other actor's μ a0's ρ would be far off: the weights differ, the test can tell
+    other = log_pi(agents[6], obs[lag], actions[lag]) - log_pi(agents[5], obs[lag], actions[lag])
+    assert np.abs(other - log_rho[lag]).mean() > 0.1
+    rho = np.exp(log_rho)
+    capped = np.minimum(rho, 1.5)
+    assert (rho > 1.5).any() and (rho < 1.5).any()  # the cap bites on some rows only
+    np.testing.assert_allclose(
+        snap.samplers["policy"].probabilities(), capped / capped.sum(), rtol=1e-3
+    )
+
+    # value sampler: ρ of the steps t..t+7 of t's segment, capped at 2
+    seg = flat.seg_end
+    assert seg[np.flatnonzero(actor[1:] != actor[:-1])].all()  # never across the two actors
+    n = len(flat)
+    traj = np.empty(n)
+    for t in range(n):
+        s, k = 0.0, t
+        while True:
+            s += log_rho[k]
+            if seg[k] or k == t + rc.traj_horizon - 1:
+                break
+            k += 1
+        traj[t] = min(s, np.log(rc.traj_clip))
+    np.testing.assert_allclose(res.traj_log_ratio, traj, atol=1e-4)
+
+    # V-trace, backwards row by row: δ_t = min(ρ̄, ρ_t)(r + γV' − V), c_t = λ_t·min(c̄, ρ_t)
+    with torch.no_grad():
+        c_agent = agents[6]
+        v = c_agent.v(c_agent.normalizer(torch.from_numpy(obs))).double().numpy()
+        v_next = c_agent.v(c_agent.normalizer(torch.from_numpy(flat.next_obs))).double().numpy()
+    lam = rc.lam ** (3 - np.arange(n) // batch + 1.0)  # four batches, the oldest first
+    targets = np.empty(n)
+    acc = 0.0
+    for t in reversed(range(n)):
+        if seg[t]:
+            boot, acc = (0.0 if flat.terminated[t] else v_next[t]), 0.0
+        else:
+            boot = v[t + 1]
+        delta = min(rc.rho_bar, rho[t]) * (flat.rewards[t] + rc.gamma * boot - v[t])
+        acc = delta + rc.gamma * lam[t] * min(rc.c_bar, rho[t]) * acc
+        targets[t] = v[t] + acc
+    np.testing.assert_allclose(res.lambdas, lam)
+    np.testing.assert_allclose(res.vtrace_targets, targets, rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.slow  # about 25 s
