@@ -7,7 +7,9 @@ function) turns those into rich tables, so both are testable without a terminal 
 network. `attach(transport, run)` wires a board to a transport.
 
 A process is DEAD (red) when its token went away, SILENT (yellow) when it has sent no Stats
-for `silent_after` seconds, LIVE otherwise.
+for `silent_after` seconds, LIVE otherwise. Each actor's row shows its weights lag (the
+newest learner's weights version minus the version it acts with); with several actors a
+fleet row closes their table (`fleet_totals`).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from rich.console import Group, RenderableType
 from rich.table import Table
@@ -40,6 +42,7 @@ COLUMNS: dict[str, tuple[tuple[str, str], ...]] = {
         ("jitter_p99_ms", "jitter p99 ms"),
         ("overruns", "overruns"),
         ("policy_version", "policy v"),
+        ("weights_lag", "lag v"),
         ("weights_latency_p99_ms", "w-latency p99 ms"),
         ("unacked", "unacked"),
         ("idle_fraction", "idle"),
@@ -127,6 +130,18 @@ QUIET: dict[str, frozenset[str]] = {
     ),  # fmt: skip
 }
 DETAILS_MAX = 8
+# The actors table's fleet row: how each column adds up over the actors.
+FLEET_TOTALS: dict[str, str] = {
+    "steps": "sum",
+    "episodes": "sum",
+    "unacked": "sum",
+    "overruns": "sum",
+    "return_mean_100": "mean",
+    "success_mean_100": "mean",
+    "weights_lag": "max",
+    "cycle_p99_ms": "max",
+    "jitter_p99_ms": "max",
+}
 
 
 @dataclass
@@ -290,6 +305,43 @@ def _details(row: ProcessRow, shown: set[str]) -> str:
     return text
 
 
+def learner_version(rows: tuple[ProcessRow, ...] | list[ProcessRow]) -> int | None:
+    """The newest weights version any learner of the run reported (None: none yet)."""
+    versions = [r.weights_version for r in rows if r.role == "learner" and r.weights_version >= 0]
+    return max(versions) if versions else None
+
+
+def with_weights_lag(row: ProcessRow, learner_v: int | None) -> ProcessRow:
+    """An actor row with ``weights_lag``: the learner's weights version minus the version
+    the actor acts with, in versions (unknown until both are known)."""
+    acting = row.values.get("policy_version", row.weights_version)
+    if learner_v is None or not isinstance(acting, int) or acting < 0:
+        return row
+    return replace(row, values={**row.values, "weights_lag": max(0, learner_v - acting)})
+
+
+def fleet_totals(rows: list[ProcessRow]) -> dict[str, Scalar]:
+    """The fleet row of the actors table (``FLEET_TOTALS``), over every actor reported,
+    dead ones included: their steps were made. A column no actor reports stays out."""
+    out: dict[str, Scalar] = {}
+    for key, how in FLEET_TOTALS.items():
+        vals = [
+            v
+            for r in rows
+            if isinstance(v := r.values.get(key), (int, float)) and not isinstance(v, bool)
+        ]
+        vals = [v for v in vals if v == v]  # NaN: nothing measured yet
+        if not vals:
+            continue
+        if how == "sum":
+            out[key] = sum(vals)
+        elif how == "max":
+            out[key] = max(vals)
+        else:
+            out[key] = float(sum(vals)) / len(vals)
+    return out
+
+
 def _role_table(role: str, rows: list[ProcessRow]) -> Table:
     cols = COLUMNS.get(role, ())
     present = {k for r in rows for k in r.values}
@@ -312,6 +364,18 @@ def _role_table(role: str, rows: list[ProcessRow]) -> Table:
             age,
             *(fmt(r.values.get(k)) for k, _ in cols),
             _details(r, shown),
+        )
+    if role == "actor" and len(rows) > 1:
+        totals = fleet_totals(rows)
+        live = sum(r.state == LIVE for r in rows)
+        table.add_section()
+        table.add_row(
+            Text("fleet", style="bold"),
+            f"{live}/{len(rows)} live",
+            "",
+            "",
+            *(fmt(totals[k]) if k in totals else "" for k, _ in cols),
+            "sums; return and success: mean; lag and p99: max",
         )
     return table
 
@@ -336,7 +400,10 @@ def render(snapshot: Snapshot) -> RenderableType:
     if not snapshot.rows:
         parts.append(Text("no process of this run seen yet", style="dim"))
     roles: dict[str, list[ProcessRow]] = {}
+    learner_v = learner_version(snapshot.rows)
     for r in snapshot.rows:
+        if r.role == "actor":
+            r = with_weights_lag(r, learner_v)
         roles.setdefault(r.role, []).append(r)
     for role, rows in roles.items():
         parts.append(_role_table(role, rows))

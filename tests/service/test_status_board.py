@@ -12,7 +12,19 @@ from rich.console import Console
 from ppor.protocol import keys
 from ppor.protocol.messages import Encoder, Receiver, Stats, decode
 from ppor.protocol.transport import ZenohTransport, free_port, loopback_endpoint
-from ppor.service.status import DEAD, LIVE, SILENT, Snapshot, StatusBoard, attach, fmt, render
+from ppor.service.status import (
+    DEAD,
+    LIVE,
+    SILENT,
+    Snapshot,
+    StatusBoard,
+    attach,
+    fleet_totals,
+    fmt,
+    learner_version,
+    render,
+    with_weights_lag,
+)
 
 RUN = "status-test"
 
@@ -164,3 +176,40 @@ def test_board_counts_malformed_stats() -> None:
     board = StatusBoard(RUN)
     board.on_stats_payload("k", b"\x00garbage")
     assert board.snapshot().refused == 1 and isinstance(board.receiver, Receiver)
+
+
+def test_actor_rows_show_their_weights_lag_and_a_fleet_row_adds_them_up() -> None:
+    now = [0.0]
+    board = StatusBoard(RUN, clock=lambda: now[0])
+    for pid, v, steps, ret, p99, unacked, overruns in (
+        ("a0", 12, 1000, -30.0, 40.5, 2, 1),
+        ("a1", 9, 800, -50.0, 41.5, 0, 0),
+        ("a2", 4, 300, -70.0, 45.25, 5, 3),
+    ):
+        board.on_stats(received(stats(
+            "actor", pid, v, policy_version=v, steps=steps, episodes=steps // 100,
+            return_mean_100=ret, cycle_p99_ms=p99, unacked=unacked, overruns=overruns,
+        )))  # fmt: skip
+    board.on_token(keys.alive(RUN, "actor", "a2"), False)  # a dead actor's steps still count
+    board.on_stats(received(stats("learner", "l0", 14, iteration=7)))
+    snap = board.snapshot()
+    rows = [with_weights_lag(r, learner_version(snap.rows)) for r in snap.rows if r.role == "actor"]
+    assert [r.values["weights_lag"] for r in rows] == [2, 5, 10]
+    totals = fleet_totals(rows)
+    assert totals == {
+        "steps": 2100, "episodes": 21, "unacked": 7, "overruns": 4, "return_mean_100": -50.0,
+        "weights_lag": 10, "cycle_p99_ms": 45.25,
+    }  # fmt: skip
+    out = text_of(snap)
+    assert "lag v" in out
+    fleet = next(line for line in out.splitlines() if line.strip("│ ").startswith("fleet"))
+    for cell in ("2/3 live", "2100", "21", "-50", "45.2", "10"):
+        assert cell in fleet, (cell, fleet)
+    assert out.index("a2") < out.index("fleet") < out.index("learner (1)")
+    # one actor: no fleet row; no learner yet: no lag
+    one = StatusBoard(RUN, clock=lambda: now[0])
+    one.on_stats(received(stats("actor", "a0", 3, policy_version=3, steps=10)))
+    out = text_of(one.snapshot())
+    assert "fleet" not in out and "lag v" not in out
+    assert with_weights_lag(one.snapshot().rows[0], None).values.get("weights_lag") is None
+    assert fleet_totals([]) == {}
