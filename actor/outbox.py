@@ -56,6 +56,7 @@ class ReliableOutbox:
         self._queue: collections.deque[RolloutChunk] = collections.deque()
         # seq -> (payload, when to resend, current resend interval)
         self._unacked: dict[int, tuple[bytes, float, float]] = {}
+        self._rows: dict[int, int] = {}  # seq -> rows, of the unacked chunks
         self._count = 0  # queued + unacked, the quantity bounded by capacity
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -64,6 +65,7 @@ class ReliableOutbox:
         self.sent = 0
         self.resent = 0
         self.acked = 0
+        self.acked_rows = 0  # rows of the acked chunks: what a fleet bench checks stored
         self.refused_puts = 0
         self.encode_errors = 0
         self.publish_errors = 0
@@ -99,6 +101,7 @@ class ReliableOutbox:
             "sent": self.sent,
             "resent": self.resent,
             "acked": self.acked,
+            "acked_rows": self.acked_rows,
             "outbox_full": self.refused_puts,
             "encode_errors": self.encode_errors,
         }
@@ -154,6 +157,7 @@ class ReliableOutbox:
                 continue
             due = time.monotonic() + self.resend_s
             self._unacked[chunk.chunk_seq] = (payload, due, self.resend_s)
+            self._rows[chunk.chunk_seq] = len(chunk)
             self._publish(payload)
             self.sent += 1
 
@@ -166,9 +170,11 @@ class ReliableOutbox:
             if ack.through >= 0:
                 for seq in [s for s in self._unacked if s <= ack.through]:
                     del self._unacked[seq]
+                    self.acked_rows += self._rows.pop(seq, 0)
                     done += 1
             for seq in ack.seqs.tolist():
                 if self._unacked.pop(int(seq), None) is not None:
+                    self.acked_rows += self._rows.pop(int(seq), 0)
                     done += 1
         if done:
             self.acked += done

@@ -95,6 +95,7 @@ QUIET: dict[str, frozenset[str]] = {
             "outbox_len",
             "sent",
             "acked",
+            "acked_rows",
             "outbox_full",
             "encode_errors",
             "weights_received",

@@ -186,6 +186,7 @@ def test_actor_streams_resends_until_acked_reports_stats_and_exits_clean(
         assert "every chunk acknowledged" in out
         doc = json.loads((tmp_path / "actor-t1.json").read_text())
         assert doc["stats"]["steps"] == 600 and doc["stats"]["unacked"] == 0
+        assert doc["stats"]["acked_rows"] == 600  # by list and by prefix, each chunk once
         assert (tmp_path / "actor-t1.log").exists()
         # its liveliness token went away with it
         assert wait_for(lambda: hub.board.snapshot().row("actor", "t1").state == DEAD, 10)
