@@ -21,7 +21,9 @@ app = typer.Typer(
 )
 bench = typer.Typer(help="Benchmarks that print timing figures.", no_args_is_help=True)
 app.add_typer(
-    bench, name="bench", help="Benchmarks: recompute, learner, ess, env, floor, ur5-link, service."
+    bench,
+    name="bench",
+    help="Benchmarks: recompute, learner, ess, env, floor, ur5-link, service, fleet.",
 )
 
 

@@ -98,7 +98,7 @@ def bench_ur5_link(
 
 def register(bench: typer.Typer) -> None:
     """Add every benchmark to the ``bench`` group."""
-    from ppor.bench import ess, learner, recompute, service
+    from ppor.bench import ess, fleet, learner, recompute, service
 
     bench.command("recompute", help="Time the full recompute of ρ, λ'-returns and V-trace.")(
         recompute.command
@@ -112,6 +112,9 @@ def register(bench: typer.Typer) -> None:
     bench.command("service", help="The three processes on loopback: actor real time.")(
         service.command
     )
+    bench.command(
+        "fleet", help="N simulated actors on one run: throughput, weights lag, rows lost."
+    )(fleet.command)
     bench.command("env")(bench_env)
     bench.command("floor")(bench_floor)
     bench.command("ur5-link")(bench_ur5_link)
