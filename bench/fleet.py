@@ -75,8 +75,10 @@ def command(
     sizes = parse_actors(actors)
     if clock not in ("fast", "realtime"):
         raise PporError(f"--clock is fast or realtime, not {clock!r}")
-    if variant not in ("ppo", "replay"):
-        raise PporError(f"--variant is ppo or replay, not {variant!r}")
+    from ppor.learner.commands import build_config
+
+    # the learner's own checks, here: a bad --batch-size is one line, not a failed service
+    build_config("ur5-sim", variant, None, {"batch_size": batch_size})
     root = out or Path(tempfile.mkdtemp(prefix="ppor-bench-fleet-"))
     runs = []
     try:

@@ -41,3 +41,5 @@ def test_bench_fleet_refuses_a_bad_actors_list_in_one_line() -> None:
         r = subprocess.run([*CMD, "--actors", bad], capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and "Traceback" not in r.stderr
         assert r.stderr.strip().count("\n") == 0 and "--actors" in r.stderr
+    r = subprocess.run([*CMD, "--batch-size", "10"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "minibatch must be in [1, batch]" in r.stderr
