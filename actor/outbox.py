@@ -88,6 +88,7 @@ class ReliableOutbox:
         self._queue: collections.deque[RolloutChunk] = collections.deque()
         # seq -> (payload, when to resend, current resend interval)
         self._unacked: dict[int, tuple[bytes, float, float]] = {}
+        self._rows: dict[int, int] = {}  # seq -> rows, of the unacked chunks
         self._count = 0  # queued + unacked, the quantity bounded by capacity
         self._lock = threading.Lock()
         self._wake = threading.Event()
@@ -96,6 +97,7 @@ class ReliableOutbox:
         self.sent = 0
         self.resent = 0
         self.acked = 0
+        self.acked_rows = 0  # rows of the acked chunks: what a fleet bench checks stored
         self.refused_puts = 0
         self.encode_errors = 0
         self.publish_errors = 0
@@ -131,6 +133,7 @@ class ReliableOutbox:
             "sent": self.sent,
             "resent": self.resent,
             "acked": self.acked,
+            "acked_rows": self.acked_rows,
             "outbox_full": self.refused_puts,
             "outbox_capacity": self.capacity,  # the chunks it keeps while none are acked
             "encode_errors": self.encode_errors,
@@ -189,6 +192,7 @@ class ReliableOutbox:
             if self.audit is not None:
                 self.audit.made(payload)
             self._unacked[chunk.chunk_seq] = (payload, due, self.resend_s)
+            self._rows[chunk.chunk_seq] = len(chunk)
             self._publish(payload)
             self.sent += 1
 
@@ -207,6 +211,8 @@ class ReliableOutbox:
                 if self._unacked.pop(int(seq), None) is not None:
                     acked.append(int(seq))
             done += len(acked)
+            for seq in acked:
+                self.acked_rows += self._rows.pop(seq, 0)
             if self.audit is not None:
                 for seq in acked:
                     self.audit.acked(seq)

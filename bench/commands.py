@@ -98,7 +98,7 @@ def bench_ur5_link(
 
 def register(bench: typer.Typer) -> None:
     """Add every benchmark to the ``bench`` group."""
-    from ppor.bench import chaos, ess, fuzz, learner, partition, recompute, service
+    from ppor.bench import chaos, ess, fleet, fuzz, learner, partition, recompute, service
 
     bench.command("recompute", help="Time the full recompute of ρ, λ'-returns and V-trace.")(
         recompute.command
@@ -121,6 +121,9 @@ def register(bench: typer.Typer) -> None:
     bench.command("partition", help="Cut the actor off its hub for a while, heal: what it cost.")(
         partition.command
     )
+    bench.command(
+        "fleet", help="N simulated actors on one run: throughput, weights lag, rows lost."
+    )(fleet.command)
     bench.command("env")(bench_env)
     bench.command("floor")(bench_floor)
     bench.command("ur5-link")(bench_ur5_link)

@@ -23,7 +23,8 @@ PROGRESS_FIELDS = [
 # batch_digest: OnPolicyBatch.rows_digest of the batch learnt from; opt_steps: Adam's steps
 # of the policy group after the iteration (both for bench chaos's audit of a resume)
 SERVICE_FIELDS = [
-    "version", "batch", "policy_lag", "on_policy_skipped", "batch_digest", "opt_steps",
+    "version", "batch", "policy_lag", "policy_lag_mean", "rows_too_old", "on_policy_skipped",
+    "batch_digest", "opt_steps",
 ]  # fmt: skip
 
 
