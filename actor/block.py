@@ -48,6 +48,7 @@ from ppor.policy.architecture import ARCH_KEYS
 LOOP_STATS: tuple[tuple[str, bool], ...] = (
     *((k, True) for k in ("cycles", "steps", "episodes", "halts", "chunks", "held", "overruns")),
     ("swaps", True),
+    ("actions_non_finite", True),
     ("dt_ms", False),
     *((k, False) for k in ("cycle_mean_ms", "cycle_p99_ms", "cycle_max_ms", "act_p99_ms")),
     *((k, False) for k in ("jitter_p50_ms", "jitter_p99_ms", "jitter_max_ms")),

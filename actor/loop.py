@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -187,6 +188,8 @@ class ActorLoop:
         self._low = np.asarray(env.action_space.low, np.float32)
         self._high = np.asarray(env.action_space.high, np.float32)
         self._clipped = np.empty(self.act_dim, np.float32)
+        # what replaces a non-finite action: zero (for velocity control: hold), in the box
+        self._safe = np.clip(np.zeros(self.act_dim, np.float32), self._low, self._high)
         self.rng = np.random.default_rng(cfg.seed)
         self._reset_seed: int | None = cfg.seed
         self.policy: PolicyHandle | None = None
@@ -207,6 +210,7 @@ class ActorLoop:
         self.cycles = 0
         self.episodes = 0
         self.halts = 0  # holds that stopped the arm first
+        self.actions_non_finite = 0  # env steps taken with the safe action (not in `steps`)
         self.swaps = 0
         self.overruns = 0
         # (start, period) ns of the latest overrun cycles, for stall attribution
@@ -423,6 +427,9 @@ class ActorLoop:
                 self._arrival_ns[self.arrivals % len(self._arrival_ns)] = ns
                 self.arrivals += 1
                 self._arrival_pending = None
+        if not (np.isfinite(action).all() and math.isfinite(logp)):
+            self._step_non_finite(t_act - t0)
+            return
         np.clip(action, self._low, self._high, out=self._clipped)
         nxt, reward, terminated, truncated, info = self.env.step(self._clipped)
         self.clock.wait_next()
@@ -441,6 +448,33 @@ class ActorLoop:
                             policy.version, self._episode_id, end)  # fmt: skip
         self._record_cycle(wake, t_act - t0)
         if done:
+            self._end_episode(info)
+        else:
+            self._obs = np.array(nxt, dtype=np.float32)
+
+    def _step_non_finite(self, act_ns: int) -> None:
+        """A NaN or inf from the policy (action or log-prob) never reaches the env: np.clip
+        would pass a NaN on. The env gets the safe action instead (zero, into the action box:
+        zero velocity holds the arm), so the arm is still commanded this cycle. No row is
+        written and no transition counted: the step is no sample of the policy, and a chunk
+        carrying a NaN could never be delivered (the codec refuses it whole). The data shows
+        the gap as a segment end (next_obs != the next row's obs), as after a halt."""
+        self.actions_non_finite += 1
+        n = self.actions_non_finite
+        if n & (n - 1) == 0:  # 1, 2, 4, 8, ...: said, never flooding the log
+            log.warning(
+                "actor %s: the policy gave a non-finite action or log-prob (%d so far); "
+                "sent the safe action %s instead",
+                self.actor_id,
+                n,
+                self._safe.tolist(),
+            )
+        nxt, reward, terminated, truncated, info = self.env.step(self._safe.copy())
+        self.clock.wait_next()
+        self._ep_ret += float(reward)
+        self._record_cycle(time.perf_counter_ns(), act_ns)
+        if terminated or truncated:
+            self.finish_chunk()  # the episode's last row is already written
             self._end_episode(info)
         else:
             self._obs = np.array(nxt, dtype=np.float32)
@@ -502,6 +536,7 @@ class ActorLoop:
             "steps": self.steps,
             "episodes": self.episodes,
             "halts": self.halts,
+            "actions_non_finite": self.actions_non_finite,
             "chunks": self.chunks,
             "held": len(self.held),
             "overruns": self.overruns,
