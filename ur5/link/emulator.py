@@ -29,6 +29,7 @@ from ppor.ur5.link.dashboard import DashboardServer
 from ppor.ur5.link.packets import LAYOUTS, build_packet, layout_for_firmware
 from ppor.ur5.link.urscript import MoveJ, SpeedJ, StopJ, URScriptError, parse_command
 from ppor.ur5.sim.arm import TICK, ArmState, RobotMode, SafetyMode, SimulatedArm
+from ppor.ur5.sim.monitor import SafetyMonitor
 from ppor.ur5.sim.setups import UR5_DEFAULT
 
 __all__ = [
@@ -143,6 +144,8 @@ class UR5Emulator:
         self.layout = layout_for_firmware(self.config.firmware)
         self._limits = joint_limits(self.config.limits)
         self.arm = SimulatedArm(self.config.q0, seed=self.config.seed)
+        # UR5_default's box and speed_max, watched every tick in wall time (under _arm_lock)
+        self.monitor = SafetyMonitor()
         self._arm_lock = threading.Lock()
         self._clients: list[_Client] = []
         self._clients_lock = threading.Lock()
@@ -408,12 +411,16 @@ class UR5Emulator:
 
     def _control(self, words: list[str]) -> str:
         if not words:
-            return "emulator: expected one of " + ", ".join((*FAULT_KINDS, "stats", "reset-stats"))
+            controls = (*FAULT_KINDS, "stats", "reset-stats", "safety")
+            return "emulator: expected one of " + ", ".join(controls)
         if words[0] == "stats":
             return json.dumps(self.stats())
         if words[0] == "stop-response":
             since = self.events[-1][0] if self.events else 0.0
             return json.dumps({"stop_response_s": self.stop_response(since)})
+        if words[0] == "safety":  # the monitor's figures since the last call, by phase
+            with self._arm_lock:
+                return json.dumps(self.monitor.take())
         if words[0] == "reset-stats":
             self.clear_commands()
             return "ok"
@@ -496,12 +503,15 @@ class UR5Emulator:
                     if isinstance(cmd, SpeedJ):
                         self.arm.speedj(cmd.qd, cmd.a, cmd.t_min)
                         self._speed_active = any(abs(v) > 0.0 for v in cmd.qd)
+                        self.monitor.command(kind, now, cmd.qd)
                     elif isinstance(cmd, StopJ):
                         self.arm.stopj(cmd.a)
                         self._speed_active = False
+                        self.monitor.command(kind, now)
                     elif isinstance(cmd, MoveJ):
                         self.arm.movej(cmd.q, cmd.a, cmd.v, cmd.t)
                         self._speed_active = False
+                        self.monitor.command(kind, now)
         record = ReceivedCommand(now, kind, line, accepted, self._packet_seq)
         with self._commands_cv:
             self._commands.append(record)
@@ -578,6 +588,7 @@ class UR5Emulator:
                 state = self.arm.tick()
                 self._controller_checks(state, now)
                 state = self.arm.state()
+                self.monitor.observe(state, now)
                 packet = self._packet(state)
             self.ticks += 1
             self._stream(packet, state.safety_mode, now)
