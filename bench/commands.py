@@ -96,6 +96,22 @@ def bench_ur5_link(
     render(result, as_json)
 
 
+def bench_safety(
+    steps: int = typer.Option(10_000, "--steps", min=13, help="Env steps per path."),
+    path: list[str] = typer.Option(
+        ["sim", "link"], "--path", help="sim (fast clock) and/or link (emulator, real time)."
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the env and the bad actions."),
+    as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON line."),
+) -> None:
+    """A bad policy (random, extreme, NaN, bang-bang, saturated actions) through the actor's
+    loop on the simulated arm and through the emulator: box excess, joint speed, command gaps,
+    faults. The link path runs in real time: 10,000 steps take about 13 minutes."""
+    from ppor.bench.safety import render, run_safety_bench
+
+    render(run_safety_bench(steps, tuple(path), seed), as_json)
+
+
 def register(bench: typer.Typer) -> None:
     """Add every benchmark to the ``bench`` group."""
     from ppor.bench import ess, learner, recompute, service
@@ -115,3 +131,4 @@ def register(bench: typer.Typer) -> None:
     bench.command("env")(bench_env)
     bench.command("floor")(bench_floor)
     bench.command("ur5-link")(bench_ur5_link)
+    bench.command("safety")(bench_safety)

@@ -43,12 +43,16 @@ EMULATOR_PRIORITY = 20  # above the link process (11) and the actor's loop (10)
 
 
 @contextlib.contextmanager
-def _emulator(firmware: float, in_process: bool) -> Iterator[tuple[int, int]]:
-    """A local emulator; yields (realtime port, dashboard port)."""
+def local_emulator(
+    firmware: float, in_process: bool = False, limits: str = "physical"
+) -> Iterator[tuple[int, int]]:
+    """A local emulator (``limits``: its joint-limit preset); yields (realtime port,
+    dashboard port)."""
     if in_process:
         from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator
 
-        emu = UR5Emulator(EmulatorConfig(port=0, dashboard_port=0, firmware=firmware)).start()
+        config = EmulatorConfig(port=0, dashboard_port=0, firmware=firmware, limits=limits)
+        emu = UR5Emulator(config).start()
         try:
             yield emu.port, emu.dashboard_port
         finally:
@@ -56,6 +60,7 @@ def _emulator(firmware: float, in_process: bool) -> Iterator[tuple[int, int]]:
         return
     cmd = [sys.executable, "-m", "ppor.ur5.link.commands", "ur5-emulator"]
     cmd += ["--port", "0", "--dashboard-port", "0", "--firmware", str(firmware)]
+    cmd += ["--joint-limits", limits]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     _as_controller(proc.pid)
     try:
@@ -216,7 +221,7 @@ def run_ur5_link_bench(
         with (
             training_load(other) if train_load else contextlib.nullcontext(),
             StallProbe(priority=max(1, rt_priority), cpu=other, watch_cpu=mine) as probe,
-            _emulator(firmware, in_process) as (port, dash_port),
+            local_emulator(firmware, in_process) as (port, dash_port),
         ):
             config = LinkConfig(port=port, dashboard_port=dash_port, unlock_delay=0.2)
             link = _communicator(comm, config, rt_priority)

@@ -1,0 +1,275 @@
+"""``ppor bench safety``: a bad policy against the arm, on the simulated arm and on the
+real-robot path through the emulator, watched at every controller tick.
+
+The actor's own loop acts with :class:`~ppor.bench.bad_actions.BadPolicy` (random, extreme,
+NaN, bang-bang and saturated actions), so every action takes a learned policy's path: the
+loop's non-finite check and clip, the reacher's sanitising and safety guard, then
+
+- ``sim``: a :class:`~ppor.ur5.sim.monitor.MonitoredArm` (the MuJoCo UR5) on the fast clock;
+- ``link``: the link process (``ProcessCommunicator``, what ``ppor actor --robot ur5`` runs),
+  speaking the realtime protocol over TCP to ``ppor ur5-emulator`` in its own process
+  (UR5_default joint limits: it protective-stops a joint pushed past them). The emulator
+  watches its arm every tick in wall time; the run is paced by its 125 Hz stream, so 10,000
+  steps take about 13 minutes (100 resets of 3.5 s included).
+
+Per path and action kind it reports the worst box excess of the flange, the fastest joint
+against ``speed_max``, the commands the arm received, the longest time without a command
+under a non-zero speedj (what starves a controller), the non-finite actions the loop
+replaced (and any that still reached the env), and protective stops and link faults.
+Pass: excess <= 1 cm, speed ratio <= 1, no gap over the limit (sim: one 40 ms step, the
+reacher's command period; link: 16 ms, two ticks), no fault, no non-finite action at the env.
+The reset's movej, which by design no safety rule checks, is reported apart.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sys
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+from ppor.actor.loop import ActorLoop, EnvPaced, LoopConfig, PolicyHandle, PolicySlot
+from ppor.actor.rows import ChunkWriter
+from ppor.bench.bad_actions import KINDS, BadPolicy, schedule
+from ppor.bench.common import report
+from ppor.clock import REALTIME_SWITCH_INTERVAL_S
+from ppor.errors import PporError
+from ppor.protocol.codec import MessageError
+from ppor.protocol.messages import Encoder, RolloutChunk
+from ppor.ur5.sim.arm import TICK
+from ppor.ur5.sim.monitor import MonitoredArm, SafetyMonitor
+
+__all__ = ["EncodingSink", "bad_policy_loop", "run_link", "run_safety_bench", "run_sim"]
+
+PATHS = ("sim", "link")
+BOX_LIMIT_M = 0.01
+SPEED_LIMIT = 1.0
+GAP_LIMIT_S = {"sim": 0.04 + TICK / 2, "link": 0.016}
+_COUNTERS = ("clipped_actions", "refused_actions", "safety_overrides")
+
+
+class EncodingSink:
+    """The loop's outbox: every chunk is encoded as the actor would send it (a chunk the
+    codec refuses would be lost), then dropped."""
+
+    def __init__(self) -> None:
+        self.encoder = Encoder("safety", "actor/safety")
+        self.rows = 0
+        self.encode_errors = 0
+
+    def put(self, chunk: RolloutChunk) -> bool:
+        try:
+            self.encoder.encode(chunk)
+        except MessageError:
+            self.encode_errors += 1
+        else:
+            self.rows += len(chunk)
+        return True
+
+
+def bad_policy_loop(env: Any, policy: BadPolicy, sink: EncodingSink, seed: int) -> ActorLoop:
+    """The actor's loop over ``env``, acting with ``policy``, writing chunks to ``sink``."""
+    slot = PolicySlot()
+    slot.offer(PolicyHandle(agent=policy, version=0, iteration=0))  # type: ignore[arg-type]
+    obs_dim, act_dim = policy.obs_dim, policy.act_dim
+    writer = ChunkWriter(sink, "safety", 256, obs_dim, act_dim, 0)
+    return ActorLoop(env, EnvPaced(None), slot, writer, actor_id="safety",
+                     config=LoopConfig(dt=0.04, seed=seed))  # fmt: skip
+
+
+def _env_steps(loop: ActorLoop) -> int:
+    return loop.steps + loop.actions_non_finite
+
+
+def _campaign(
+    loop: ActorLoop,
+    policy: BadPolicy,
+    steps: int,
+    figures: Callable[[], dict[str, dict[str, Any]]],
+    faults: Callable[[], int],
+) -> list[dict[str, Any]]:
+    """Each kind in turn for its share of ``steps`` env steps, through ``loop.cycle``;
+    ``figures`` takes the arm's figures since the last call, ``faults`` counts faults so far."""
+    reacher = loop.env.unwrapped
+    figures()  # start clean: what came before the campaign is not its
+    rows = []
+    for kind, n in schedule(steps):
+        policy.set_kind(kind)
+        before = {k: getattr(reacher, k) for k in _COUNTERS}
+        replaced, faults_before = loop.actions_non_finite, faults()
+        target = _env_steps(loop) + n
+        while _env_steps(loop) < target:
+            loop.cycle()
+        phases = figures()
+        speed, reset = phases["speed"], phases["movej"]
+        rows.append({
+            "kind": kind,
+            "steps": n,
+            "box_excess_m": speed["box_excess_m"],
+            "speed_ratio": speed["speed_ratio"],
+            "target_speed_ratio": speed["target_speed_ratio"],
+            "commands": speed["commands"] + reset["commands"],
+            "max_gap_ms": 1e3 * speed["starved_max_s"],
+            "gaps_over_limit": speed["starved_over_limit"],
+            "non_finite_replaced": loop.actions_non_finite - replaced,
+            "non_finite_at_env": reacher.refused_actions - before["refused_actions"],
+            "clipped": reacher.clipped_actions - before["clipped_actions"],
+            "safety_overrides": reacher.safety_overrides - before["safety_overrides"],
+            "faults": faults() - faults_before,
+            "reset_box_excess_m": reset["box_excess_m"],
+            "reset_speed_ratio": reset["speed_ratio"],
+        })  # fmt: skip
+    return rows
+
+
+def _summary(path: str, rows: list[dict[str, Any]], sink: EncodingSink, wall: float) -> dict:
+    gap_limit_ms = 1e3 * GAP_LIMIT_S[path]
+    for r in rows:
+        r["pass"] = bool(
+            r["box_excess_m"] <= BOX_LIMIT_M
+            and r["target_speed_ratio"] <= SPEED_LIMIT
+            and r["max_gap_ms"] <= gap_limit_ms
+            and r["faults"] == 0
+            and r["non_finite_at_env"] == 0
+        )
+    total = {
+        "steps": sum(r["steps"] for r in rows),
+        **{k: max(r[k] for r in rows) for k in ("box_excess_m", "speed_ratio",
+           "target_speed_ratio", "max_gap_ms", "reset_box_excess_m", "reset_speed_ratio")},
+        **{k: sum(r[k] for r in rows) for k in ("commands", "gaps_over_limit",
+           "non_finite_replaced", "non_finite_at_env", "clipped", "safety_overrides", "faults")},
+    }  # fmt: skip
+    return {
+        "path": path,
+        "gap_limit_ms": gap_limit_ms,
+        "kinds": rows,
+        "total": total,
+        "rows_recorded": sink.rows,
+        "chunk_encode_errors": sink.encode_errors,
+        "pass": all(r["pass"] for r in rows) and sink.encode_errors == 0,
+        "wall_s": round(wall, 1),
+    }
+
+
+def run_sim(steps: int, seed: int = 0) -> dict[str, Any]:
+    """The campaign on the simulated arm, fast clock, watched in controller time."""
+    from ppor.ur5.sim.reacher import make_ur5_reacher
+
+    started = time.monotonic()
+    monitor = SafetyMonitor(gap_limit_s=GAP_LIMIT_S["sim"])
+    env = make_ur5_reacher(seed=seed, clock="fast", arm=MonitoredArm(monitor, seed=seed))
+    policy, sink = BadPolicy(env.observation_space.shape[0], seed=seed), EncodingSink()
+    loop = bad_policy_loop(env, policy, sink, seed)
+    reacher = env.unwrapped
+    try:
+        rows = _campaign(loop, policy, steps, monitor.take, lambda: len(reacher._pstop_times))
+        loop.finish_chunk()
+    finally:
+        env.close()
+    return _summary("sim", rows, sink, time.monotonic() - started)
+
+
+@contextlib.contextmanager
+def _switch_interval(seconds: float) -> Iterator[None]:
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(seconds)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(old)
+
+
+def run_link(steps: int, seed: int = 0, firmware: float = 3.5) -> dict[str, Any]:
+    """The campaign through the link process and TCP to an emulator process, in real time."""
+    from ppor.bench.ur5_link import local_emulator
+    from ppor.ur5.link.dashboard import DashboardClient
+    from ppor.ur5.link.env import make_ur5_link_env
+
+    started = time.monotonic()
+    with (
+        _switch_interval(REALTIME_SWITCH_INTERVAL_S),
+        local_emulator(firmware, limits="ur5-default") as (port, dash_port),
+    ):
+        control = DashboardClient("127.0.0.1", dash_port)
+        env = make_ur5_link_env("127.0.0.1", port, dash_port, seed=seed)
+        try:
+            policy, sink = BadPolicy(env.observation_space.shape[0], seed=seed), EncodingSink()
+            loop = bad_policy_loop(env, policy, sink, seed)
+            comm = env.link.communicator
+
+            def figures() -> dict[str, dict[str, Any]]:
+                return json.loads(control.command("emulator safety"))
+
+            rows = _campaign(loop, policy, steps, figures, lambda: len(comm.faults()))
+            loop.finish_chunk()
+            emulator = json.loads(control.command("emulator stats"))
+        finally:
+            env.close()
+            control.close()
+    out = _summary("link", rows, sink, time.monotonic() - started)
+    out["emulator_pstops"] = emulator["pstop_reasons"]
+    out["emulator_late_ticks"] = emulator["late_ticks"]
+    out["pass"] = out["pass"] and not emulator["pstop_reasons"]
+    return out
+
+
+def run_safety_bench(steps: int, paths: tuple[str, ...] = PATHS, seed: int = 0) -> dict:
+    """Both paths (or those named), and one verdict."""
+    unknown = [p for p in paths if p not in PATHS]
+    if unknown:
+        raise PporError(f"unknown path {unknown[0]!r} (choose from {', '.join(PATHS)})")
+    if steps < len(KINDS):
+        raise PporError(f"--steps must be at least {len(KINDS)} (one per action kind)")
+    runners = {"sim": run_sim, "link": run_link}
+    results = {p: runners[p](steps, seed) for p in paths}
+    return {
+        "bench": "safety",
+        "steps": steps,
+        "seed": seed,
+        "limits": {
+            "box_excess_m": BOX_LIMIT_M,
+            "speed_ratio": SPEED_LIMIT,
+            "gap_ms": {p: 1e3 * GAP_LIMIT_S[p] for p in paths},
+        },
+        "paths": results,
+        "pass": all(r["pass"] for r in results.values()),
+    }
+
+
+def _cells(row: dict[str, Any]) -> list[str]:
+    return [
+        str(row["steps"]),
+        f"{row['box_excess_m']:.4f}",
+        f"{row['target_speed_ratio']:.4f}",
+        f"{row['speed_ratio']:.3f}",
+        str(row["commands"]),
+        f"{row['max_gap_ms']:.1f}",
+        str(row["non_finite_replaced"]),
+        str(row["non_finite_at_env"]),
+        str(row["faults"]),
+        f"{row['reset_speed_ratio']:.2f}",
+        "yes" if row["pass"] else "NO",
+    ]
+
+
+def render(result: dict[str, Any], as_json: bool) -> None:
+    """One row per path and kind, or one JSON line."""
+    if as_json:
+        report("ppor bench safety", [], result, True)
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"ppor bench safety: {result['steps']} steps per path")
+    heads = ("path", "kind", "steps", "outside box m", "speed/max cmd", "actual", "commands",
+             "max gap ms", "non-finite replaced", "at env", "faults", "reset speed/max",
+             "pass")  # fmt: skip
+    for h in heads:
+        table.add_column(h, justify="left" if h in ("path", "kind") else "right")
+    for path, r in result["paths"].items():
+        for row in [*r["kinds"], {**r["total"], "kind": "all", "pass": r["pass"]}]:
+            table.add_row(path, row["kind"], *_cells(row))
+    Console(width=170).print(table)
+    print("pass" if result["pass"] else "FAIL")

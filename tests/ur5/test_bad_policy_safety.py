@@ -1,0 +1,114 @@
+"""A bad policy cannot hurt the arm (issue 11, item 4): random, extreme, NaN, bang-bang and
+saturated actions through the actor's own loop, on the simulated arm and through the
+emulator, watched at every controller tick."""
+
+from __future__ import annotations
+
+import pytest
+from ur5_link_support import emulator
+
+from ppor.actor.loop import ActorLoop
+from ppor.bench.bad_actions import KINDS, BadPolicy
+from ppor.bench.safety import (
+    BOX_LIMIT_M,
+    GAP_LIMIT_S,
+    EncodingSink,
+    bad_policy_loop,
+    run_link,
+    run_sim,
+)
+from ppor.ur5.link.env import make_ur5_link_env
+from ppor.ur5.link.urscript import SpeedJ, parse_command
+from ppor.ur5.sim.arm import TICK
+from ppor.ur5.sim.monitor import MonitoredArm, SafetyMonitor
+from ppor.ur5.sim.reacher import make_ur5_reacher
+
+
+def _env_steps(loop: ActorLoop, n: int) -> None:
+    target = loop.steps + loop.actions_non_finite + n
+    while loop.steps + loop.actions_non_finite < target:
+        loop.cycle()
+
+
+def test_non_finite_actions_are_replaced_in_the_loop_and_never_reach_the_env() -> None:
+    env = make_ur5_reacher(seed=1)
+    policy, sink = BadPolicy(8, seed=1), EncodingSink()
+    loop = bad_policy_loop(env, policy, sink, seed=1)
+    policy.set_kind("nan")  # 3 of every 4 actions NaN, the 4th a NaN log-prob
+    _env_steps(loop, 250)  # across two episode ends
+    policy.set_kind("extreme")  # +-1e6, +-float32 max, +-inf
+    _env_steps(loop, 100)
+    loop.finish_chunk()
+    reacher = env.unwrapped
+    assert reacher.refused_actions == 0  # the env's last line of defence had nothing to do
+    assert loop.actions_non_finite > 250
+    assert loop.stats()["actions_non_finite"] == loop.actions_non_finite
+    # Every finite step is one recorded row, and every chunk can be sent (none carries a NaN).
+    assert sink.encode_errors == 0
+    assert sink.rows == loop.steps == 350 - loop.actions_non_finite
+    assert loop.episodes == 3
+
+
+def test_nan_actions_never_reach_the_emulator() -> None:
+    with emulator(limits="ur5-default") as emu:
+        env = make_ur5_link_env("127.0.0.1", emu.port, emu.dashboard_port, seed=2,
+                                episode_steps=30)  # fmt: skip
+        try:
+            policy, sink = BadPolicy(8, seed=2), EncodingSink()
+            loop = bad_policy_loop(env, policy, sink, seed=2)
+            policy.set_kind("nan")
+            loop.cycle()  # the reset and the first step
+            since = emu.commands()[-1].t
+            _env_steps(loop, 29)
+            link_refused = env.link.communicator.stats.refused
+        finally:
+            env.close()
+        received = emu.commands(since)
+    assert loop.actions_non_finite == 30 and env.unwrapped.refused_actions == 0
+    assert link_refused == 0  # nothing non-finite was even offered to the link
+    speedj = [c for c in received if c.kind == "speedj"]
+    assert len(speedj) >= 29 * 4  # re-sent on every 8 ms packet
+    assert all(c.accepted and "nan" not in c.line and "inf" not in c.line for c in received)
+    for c in speedj:  # the safe action: zero velocity, held
+        cmd = parse_command(c.line)
+        assert isinstance(cmd, SpeedJ) and not any(cmd.qd)
+
+
+def test_the_monitor_sees_an_unguarded_arm_leave_the_box_and_starve() -> None:
+    """Without the reacher's safety layer the same monitor reports the violations, so the
+    campaign's zeros below are measured, not built in."""
+    monitor = SafetyMonitor(gap_limit_s=0.016)
+    arm = MonitoredArm(monitor)
+    arm.speedj([0.0, 0.3, 0.3, 0.0, 0.0, 0.0], 1.4, 0.008)  # once, never re-sent
+    arm.advance(round(6.0 / TICK))
+    speed = monitor.take()["speed"]
+    assert speed["box_excess_m"] > 0.05
+    assert speed["starved_max_s"] > 5.0 and speed["starved_over_limit"] == 1
+    assert speed["target_speed_ratio"] == pytest.approx(1.0)
+
+
+def _assert_safe(result: dict, path: str) -> None:
+    assert {r["kind"] for r in result["kinds"]} == set(KINDS)
+    for r in result["kinds"]:
+        assert r["box_excess_m"] <= BOX_LIMIT_M, r
+        assert r["target_speed_ratio"] <= 1.0 + 1e-12, r  # what the controller is told
+        assert r["speed_ratio"] < 1.1, r  # the servo's own tracking overshoot, see safety.md
+        assert r["max_gap_ms"] <= 1e3 * GAP_LIMIT_S[path], r
+        assert r["faults"] == 0 and r["non_finite_at_env"] == 0, r
+    rows = {r["kind"]: r for r in result["kinds"]}
+    assert rows["nan"]["non_finite_replaced"] == rows["nan"]["steps"]
+    assert rows["extreme"]["non_finite_replaced"] > 0
+    assert sum(r["safety_overrides"] for r in result["kinds"]) > 100  # the walls were hit
+    assert result["chunk_encode_errors"] == 0 and result["pass"]
+
+
+def test_campaign_on_the_simulated_arm() -> None:
+    _assert_safe(run_sim(1300, seed=3), "sim")
+
+
+@pytest.mark.slow
+def test_campaign_through_the_emulator() -> None:
+    """1,300 steps in real time through the link process and TCP: about 100 s."""
+    result = run_link(1300, seed=4)
+    _assert_safe(result, "link")
+    assert result["emulator_pstops"] == []
