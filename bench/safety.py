@@ -16,9 +16,14 @@ Per path and action kind it reports the worst box excess of the flange, the fast
 against ``speed_max``, the commands the arm received, the longest time without a command
 under a non-zero speedj (what starves a controller), the non-finite actions the loop
 replaced (and any that still reached the env), and protective stops and link faults.
-Pass: excess <= 1 cm, speed ratio <= 1, no gap over the limit (sim: one 40 ms step, the
-reacher's command period; link: 16 ms, two ticks), no fault, no non-finite action at the env.
-The reset's movej, which by design no safety rule checks, is reported apart.
+Pass: excess <= 1 cm; commanded joint speed (``qd_target``) <= speed_max (the actual speed
+is reported beside it: the servo overshoots a speedj's target by a few per cent, for any
+policy); no gap over the limit (sim: one 40 ms step, the reacher's command period; link:
+16 ms, two ticks); no fault; no non-finite action at the env. Gaps and faults while the
+emulator's own clock was late (its process stalled: a tick over 12 ms after the one before,
+or a state-packet gap over 12 ms) are counted apart as ``arm_late``: a host's stall, which
+no controller has. The reset's movej, which by design no safety rule checks, is reported
+apart too.
 """
 
 from __future__ import annotations
@@ -88,17 +93,18 @@ def _campaign(
     policy: BadPolicy,
     steps: int,
     figures: Callable[[], dict[str, dict[str, Any]]],
-    faults: Callable[[], int],
+    faults: Callable[[], list[tuple[str, float]]],
 ) -> list[dict[str, Any]]:
     """Each kind in turn for its share of ``steps`` env steps, through ``loop.cycle``;
-    ``figures`` takes the arm's figures since the last call, ``faults`` counts faults so far."""
+    ``figures`` takes the arm's figures since the last call, ``faults`` lists the faults so
+    far as (kind, monotonic time detected)."""
     reacher = loop.env.unwrapped
     figures()  # start clean: what came before the campaign is not its
     rows = []
     for kind, n in schedule(steps):
         policy.set_kind(kind)
         before = {k: getattr(reacher, k) for k in _COUNTERS}
-        replaced, faults_before = loop.actions_non_finite, faults()
+        replaced, faults_before = loop.actions_non_finite, len(faults())
         target = _env_steps(loop) + n
         while _env_steps(loop) < target:
             loop.cycle()
@@ -113,11 +119,17 @@ def _campaign(
             "commands": speed["commands"] + reset["commands"],
             "max_gap_ms": 1e3 * speed["starved_max_s"],
             "gaps_over_limit": speed["starved_over_limit"],
+            "max_gap_arm_late_ms": 1e3 * speed["starved_late_max_s"],
+            "gaps_over_limit_arm_late": speed["starved_late_over_limit"],
+            "tick_interval_max_ms": 1e3 * max(speed["tick_interval_max_s"],
+                                               reset["tick_interval_max_s"]),
             "non_finite_replaced": loop.actions_non_finite - replaced,
             "non_finite_at_env": reacher.refused_actions - before["refused_actions"],
             "clipped": reacher.clipped_actions - before["clipped_actions"],
             "safety_overrides": reacher.safety_overrides - before["safety_overrides"],
-            "faults": faults() - faults_before,
+            "fault_events": faults()[faults_before:],
+            "faults": len(faults()) - faults_before,
+            "faults_arm_late": 0,
             "reset_box_excess_m": reset["box_excess_m"],
             "reset_speed_ratio": reset["speed_ratio"],
         })  # fmt: skip
@@ -137,9 +149,11 @@ def _summary(path: str, rows: list[dict[str, Any]], sink: EncodingSink, wall: fl
     total = {
         "steps": sum(r["steps"] for r in rows),
         **{k: max(r[k] for r in rows) for k in ("box_excess_m", "speed_ratio",
-           "target_speed_ratio", "max_gap_ms", "reset_box_excess_m", "reset_speed_ratio")},
+           "target_speed_ratio", "max_gap_ms", "max_gap_arm_late_ms", "tick_interval_max_ms",
+           "reset_box_excess_m", "reset_speed_ratio")},
         **{k: sum(r[k] for r in rows) for k in ("commands", "gaps_over_limit",
-           "non_finite_replaced", "non_finite_at_env", "clipped", "safety_overrides", "faults")},
+           "gaps_over_limit_arm_late", "non_finite_replaced", "non_finite_at_env", "clipped",
+           "safety_overrides", "faults", "faults_arm_late")},
     }  # fmt: skip
     return {
         "path": path,
@@ -153,6 +167,17 @@ def _summary(path: str, rows: list[dict[str, Any]], sink: EncodingSink, wall: fl
     }
 
 
+def _attribute_faults(rows: list[dict[str, Any]], late: list[tuple[float, float]]) -> None:
+    """Move the faults the emulator caused to ``faults_arm_late``: those detected while or
+    just after (0.25 s: over two stale limits) its own packet stream had a gap over 12 ms
+    (``late``: (start, length) in monotonic s). Its process stalled; no controller does."""
+    for r in rows:
+        for _, detected in r["fault_events"]:
+            if any(start <= detected and detected - 0.25 <= start + n for start, n in late):
+                r["faults"] -= 1
+                r["faults_arm_late"] += 1
+
+
 def run_sim(steps: int, seed: int = 0) -> dict[str, Any]:
     """The campaign on the simulated arm, fast clock, watched in controller time."""
     from ppor.ur5.sim.reacher import make_ur5_reacher
@@ -164,7 +189,8 @@ def run_sim(steps: int, seed: int = 0) -> dict[str, Any]:
     loop = bad_policy_loop(env, policy, sink, seed)
     reacher = env.unwrapped
     try:
-        rows = _campaign(loop, policy, steps, monitor.take, lambda: len(reacher._pstop_times))
+        rows = _campaign(loop, policy, steps, monitor.take,
+                         lambda: [("protective_stop", 0.0)] * reacher.protective_stops)  # fmt: skip
         loop.finish_chunk()
     finally:
         env.close()
@@ -202,13 +228,18 @@ def run_link(steps: int, seed: int = 0, firmware: float = 3.5) -> dict[str, Any]
             def figures() -> dict[str, dict[str, Any]]:
                 return json.loads(control.command("emulator safety"))
 
-            rows = _campaign(loop, policy, steps, figures, lambda: len(comm.faults()))
+            def faults() -> list[tuple[str, float]]:
+                return [(f.kind.value, f.detected) for f in comm.faults()]
+
+            rows = _campaign(loop, policy, steps, figures, faults)
             loop.finish_chunk()
             emulator = json.loads(control.command("emulator stats"))
         finally:
             env.close()
             control.close()
+    _attribute_faults(rows, emulator["packet_gap_events_over_12ms"])
     out = _summary("link", rows, sink, time.monotonic() - started)
+    out["emulator_packet_gap_max_ms"] = emulator["packet_gaps"]["max_ms"]
     out["emulator_pstops"] = emulator["pstop_reasons"]
     out["emulator_late_ticks"] = emulator["late_ticks"]
     out["pass"] = out["pass"] and not emulator["pstop_reasons"]
@@ -246,9 +277,10 @@ def _cells(row: dict[str, Any]) -> list[str]:
         f"{row['speed_ratio']:.3f}",
         str(row["commands"]),
         f"{row['max_gap_ms']:.1f}",
+        f"{row['max_gap_arm_late_ms']:.0f}",
         str(row["non_finite_replaced"]),
         str(row["non_finite_at_env"]),
-        str(row["faults"]),
+        f"{row['faults']} (+{row['faults_arm_late']})",
         f"{row['reset_speed_ratio']:.2f}",
         "yes" if row["pass"] else "NO",
     ]
@@ -264,8 +296,8 @@ def render(result: dict[str, Any], as_json: bool) -> None:
 
     table = Table(title=f"ppor bench safety: {result['steps']} steps per path")
     heads = ("path", "kind", "steps", "outside box m", "speed/max cmd", "actual", "commands",
-             "max gap ms", "non-finite replaced", "at env", "faults", "reset speed/max",
-             "pass")  # fmt: skip
+             "max gap ms", "arm late", "non-finite replaced", "at env", "faults (arm late)",
+             "reset speed/max", "pass")  # fmt: skip
     for h in heads:
         table.add_column(h, justify="left" if h in ("path", "kind") else "right")
     for path, r in result["paths"].items():

@@ -19,7 +19,7 @@ from ppor.bench.safety import (
 )
 from ppor.ur5.link.env import make_ur5_link_env
 from ppor.ur5.link.urscript import SpeedJ, parse_command
-from ppor.ur5.sim.arm import TICK
+from ppor.ur5.sim.arm import TICK, SimulatedArm
 from ppor.ur5.sim.monitor import MonitoredArm, SafetyMonitor
 from ppor.ur5.sim.reacher import make_ur5_reacher
 
@@ -112,3 +112,23 @@ def test_campaign_through_the_emulator() -> None:
     result = run_link(1300, seed=4)
     _assert_safe(result, "link")
     assert result["emulator_pstops"] == []
+
+
+def test_a_gap_while_the_arms_own_clock_is_late_is_kept_apart() -> None:
+    """The emulator's process can stall (a host's stall): its ticks come late and so do the
+    commands that answer them. That gap is counted apart; a gap between on-time ticks is ours."""
+    arm, monitor = SimulatedArm(), SafetyMonitor(gap_limit_s=0.016)
+    qd = [0.0, 0.1, 0.0, 0.0, 0.0, 0.0]
+    arm.speedj(qd, 1.4, 0.008)
+    monitor.command("speedj", 0.0, qd)
+    for t in (0.008, 0.016, 0.024, 0.032):  # on time, but no command for 40 ms: ours
+        monitor.observe(arm.tick(), t)
+    monitor.command("speedj", 0.040, qd)
+    monitor.observe(arm.tick(), 0.140)  # the arm's clock stalled for 100 ms
+    monitor.command("speedj", 0.141, qd)
+    speed = monitor.take()["speed"]
+    assert speed["starved_max_s"] == pytest.approx(0.040)
+    assert speed["starved_over_limit"] == 1
+    assert speed["starved_late_max_s"] == pytest.approx(0.101)
+    assert speed["starved_late_over_limit"] == 1
+    assert speed["tick_interval_max_s"] == pytest.approx(0.108)

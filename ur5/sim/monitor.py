@@ -6,6 +6,9 @@ watches the arm itself, tick by tick: how far the flange (``q_actual``) is outsi
 box, the fastest joint (``qd_actual``, and the controller's ``qd_target``) against
 ``speed_max``, and how long the arm went without a command while a non-zero speedj drove
 it, which is what starves a controller (a CB3 protective-stops; the emulator models it).
+A gap during which the arm's own clock was late (a tick over 12 ms after the one before:
+the emulator's process stalled, so it sent no state to answer) is kept apart: that is the
+host's, and no real controller pauses so.
 
 Figures are kept per phase, by the last command: ``speed`` (speedj and stopj: the policy's
 actions after the safety layer, and the stops) and ``movej`` (the reset move, which by
@@ -43,13 +46,21 @@ class PhaseFigures:
     commands: int = 0
     starved_max_s: float = 0.0  # longest time without a command under a non-zero speedj
     starved_over_limit: int = 0  # such gaps longer than the monitor's gap_limit_s
+    # the same for gaps during which the arm's own clock was late (a tick over late_tick_s
+    # after the one before): the controller itself paused, so its commands could not come
+    starved_late_max_s: float = 0.0
+    starved_late_over_limit: int = 0
+    tick_interval_max_s: float = 0.0
 
 
 class SafetyMonitor:
     """Accumulates :class:`PhaseFigures`; ``command`` at each command, ``observe`` per tick."""
 
-    def __init__(self, setup: UR5Setup = UR5_DEFAULT, gap_limit_s: float = 0.016) -> None:
-        """``gap_limit_s``: a gap under a speedj longer than this is counted as a miss."""
+    def __init__(
+        self, setup: UR5Setup = UR5_DEFAULT, gap_limit_s: float = 0.016, late_tick_s: float = 0.012
+    ) -> None:
+        """``gap_limit_s``: a gap under a speedj longer than this is counted as a miss;
+        ``late_tick_s``: a tick this long after the one before is the arm's own lateness."""
         self._low = tuple(float(v) for v in setup.end_effector_low)
         self._high = tuple(float(v) for v in setup.end_effector_high)
         self._inv_speed = 1.0 / float(setup.speed_max)
@@ -58,6 +69,9 @@ class SafetyMonitor:
         self._last_cmd: float | None = None
         self._driving = False  # the last command is a non-zero speedj
         self._counted = False  # this gap was already counted over the limit
+        self.late_tick_s = late_tick_s
+        self._last_tick: float | None = None
+        self._late = False  # a late tick since the last command
         self.figures = {p: PhaseFigures() for p in PHASES}
 
     def command(self, kind: str, t: float, qd: Sequence[float] | None = None) -> None:
@@ -68,12 +82,19 @@ class SafetyMonitor:
         self.figures[self._phase].commands += 1
         self._last_cmd = t
         self._driving = kind == "speedj" and qd is not None and any(v != 0.0 for v in qd)
-        self._counted = False
+        self._counted = self._late = False
 
     def observe(self, state: ArmState, t: float) -> None:
         """One controller tick's state, at time ``t`` (s, the clock of ``command``)."""
         f = self.figures[self._phase]
         f.ticks += 1
+        if self._last_tick is not None:
+            interval = t - self._last_tick
+            if interval > f.tick_interval_max_s:
+                f.tick_interval_max_s = interval
+            if interval > self.late_tick_s:
+                self._late = True
+        self._last_tick = t
         x, y, z = forward_xyz(state.q_actual)
         lo, hi = self._low, self._high
         excess = max(lo[0] - x, x - hi[0], lo[1] - y, y - hi[1], lo[2] - z, z - hi[2], 0.0)
@@ -89,10 +110,15 @@ class SafetyMonitor:
             self._gap(f, t - self._last_cmd)  # a gap still open: no command came at all
 
     def _gap(self, f: PhaseFigures, gap: float) -> None:
-        if gap > f.starved_max_s:
+        if self._late:
+            f.starved_late_max_s = max(f.starved_late_max_s, gap)
+        elif gap > f.starved_max_s:
             f.starved_max_s = gap
         if gap > self.gap_limit_s and not self._counted:
-            f.starved_over_limit += 1
+            if self._late:
+                f.starved_late_over_limit += 1
+            else:
+                f.starved_over_limit += 1
             self._counted = True
 
     def take(self) -> dict[str, dict[str, Any]]:

@@ -123,6 +123,7 @@ class UR5Reacher2D(gym.Env):
         self._steps = 0
         self._pstop_since: float | None = None
         self._pstop_times: list[float] = []
+        self.protective_stops = 0  # seen since the env was made
         self.clipped_actions = 0
         self.refused_actions = 0
         self.safety_overrides = 0
@@ -272,6 +273,7 @@ class UR5Reacher2D(gym.Env):
             if self._pstop_since is None:
                 self._pstop_since = float(state.time)
                 self._pstop_times.append(self._pstop_since)
+                self.protective_stops += 1
                 recent = [t for t in self._pstop_times if self._pstop_since - t < PSTOP_WINDOW]
                 self._pstop_times = recent
                 if len(recent) > MAX_PSTOPS:
