@@ -319,13 +319,17 @@ class UR5Emulator:
                 self._commands_cv.wait(left)
 
     def packets_sent(self) -> list[tuple[int, float, int]]:
-        """Recent packets as (sequence, monotonic send time, safety mode)."""
+        """Recent packets as (sequence, monotonic send time, safety mode).
+
+        A copy made in one C call: a Python loop over the deque while the tick thread
+        appends raises "deque mutated during iteration" (``emulator stats`` did, after
+        10 minutes of packets on a loaded host)."""
         return list(self._packet_log)
 
     def stop_response(self, since: float) -> float | None:
         """Seconds from the first packet after ``since`` in a stop-worthy safety mode to the
         first stopj received after it (the controller-side view of the stop latency)."""
-        sent = [t for _, t, mode in self._packet_log if t >= since and mode not in (1, 2)]
+        sent = [t for _, t, mode in self.packets_sent() if t >= since and mode not in (1, 2)]
         if not sent:
             return None
         stop = next((c for c in self.commands(sent[0]) if c.kind == "stopj"), None)
@@ -343,7 +347,7 @@ class UR5Emulator:
             kinds[c.kind] = kinds.get(c.kind, 0) + 1
         state = self.state()
         start = cmds[0].t if cmds else math.inf
-        packets = [(seq, t) for seq, t, _ in self._packet_log if t >= start]
+        packets = [(seq, t) for seq, t, _ in self.packets_sent() if t >= start]
         sent_at = dict(packets)
         response = [c.t - sent_at[c.packet_seq] for c in cmds if c.packet_seq in sent_at]
         cmd_times = np.array([c.t for c in cmds])
