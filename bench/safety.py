@@ -46,7 +46,10 @@ from ppor.protocol.messages import Encoder, RolloutChunk
 from ppor.ur5.sim.arm import TICK
 from ppor.ur5.sim.monitor import MonitoredArm, SafetyMonitor
 
-__all__ = ["EncodingSink", "bad_policy_loop", "run_link", "run_safety_bench", "run_sim"]
+__all__ = [
+    "EncodingSink", "attribute_faults", "bad_policy_loop", "link_faults", "run_link",
+    "run_safety_bench", "run_sim",
+]  # fmt: skip
 
 PATHS = ("sim", "link")
 BOX_LIMIT_M = 0.01
@@ -167,7 +170,12 @@ def _summary(path: str, rows: list[dict[str, Any]], sink: EncodingSink, wall: fl
     }
 
 
-def _attribute_faults(rows: list[dict[str, Any]], late: list[tuple[float, float]]) -> None:
+def link_faults(comm: Any) -> list[tuple[str, float]]:
+    """A communicator's faults so far as (kind, monotonic time detected)."""
+    return [(f.kind.value, f.detected_at) for f in comm.faults()]
+
+
+def attribute_faults(rows: list[dict[str, Any]], late: list[tuple[float, float]]) -> None:
     """Move the faults the emulator caused to ``faults_arm_late``: those detected while or
     just after (0.25 s: over two stale limits) its own packet stream had a gap over 12 ms
     (``late``: (start, length) in monotonic s). Its process stalled; no controller does."""
@@ -228,16 +236,13 @@ def run_link(steps: int, seed: int = 0, firmware: float = 3.5) -> dict[str, Any]
             def figures() -> dict[str, dict[str, Any]]:
                 return json.loads(control.command("emulator safety"))
 
-            def faults() -> list[tuple[str, float]]:
-                return [(f.kind.value, f.detected) for f in comm.faults()]
-
-            rows = _campaign(loop, policy, steps, figures, faults)
+            rows = _campaign(loop, policy, steps, figures, lambda: link_faults(comm))
             loop.finish_chunk()
             emulator = json.loads(control.command("emulator stats"))
         finally:
             env.close()
             control.close()
-    _attribute_faults(rows, emulator["packet_gap_events_over_12ms"])
+    attribute_faults(rows, emulator["packet_gap_events_over_12ms"])
     out = _summary("link", rows, sink, time.monotonic() - started)
     out["emulator_packet_gap_max_ms"] = emulator["packet_gaps"]["max_ms"]
     out["emulator_pstops"] = emulator["pstop_reasons"]

@@ -5,7 +5,7 @@ emulator, watched at every controller tick."""
 from __future__ import annotations
 
 import pytest
-from ur5_link_support import emulator
+from ur5_link_support import emulator, link, wait_for
 
 from ppor.actor.loop import ActorLoop
 from ppor.bench.bad_actions import KINDS, BadPolicy
@@ -13,7 +13,9 @@ from ppor.bench.safety import (
     BOX_LIMIT_M,
     GAP_LIMIT_S,
     EncodingSink,
+    attribute_faults,
     bad_policy_loop,
+    link_faults,
     run_link,
     run_sim,
 )
@@ -132,3 +134,23 @@ def test_a_gap_while_the_arms_own_clock_is_late_is_kept_apart() -> None:
     assert speed["starved_late_max_s"] == pytest.approx(0.101)
     assert speed["starved_late_over_limit"] == 1
     assert speed["tick_interval_max_s"] == pytest.approx(0.108)
+
+
+def test_a_fault_the_emulator_caused_by_stalling_is_counted_apart() -> None:
+    """A stale stream is a fault the link must answer; when the emulator's own packets
+    stopped (its process stalled), the bench books it to the emulator, not to the link."""
+    with link() as (emu, comm):
+        comm.speedj([0.0] * 6)  # commands flow, as in a campaign (stats count from the first)
+        assert wait_for(lambda: len(emu.commands()) > 5, 1.0)
+        emu.stop_streaming(0.3)
+        assert wait_for(lambda: len(comm.faults()) > 0, 2.0)
+        faults = link_faults(comm)
+        assert wait_for(lambda: emu.stats()["packet_gap_events_over_12ms"] != [], 2.0)
+        late = emu.stats()["packet_gap_events_over_12ms"]
+    assert faults[0][0] == "stale_stream"
+    rows = [{"fault_events": faults, "faults": len(faults), "faults_arm_late": 0}]
+    attribute_faults(rows, late)
+    assert rows[0]["faults"] == 0 and rows[0]["faults_arm_late"] == len(faults)
+    on_time = [{"fault_events": faults, "faults": len(faults), "faults_arm_late": 0}]
+    attribute_faults(on_time, [])  # with the packets on time the fault is the link's
+    assert on_time[0]["faults"] == len(faults)
