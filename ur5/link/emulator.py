@@ -29,6 +29,7 @@ from ppor.ur5.link.dashboard import DashboardServer
 from ppor.ur5.link.packets import LAYOUTS, build_packet, layout_for_firmware
 from ppor.ur5.link.urscript import MoveJ, SpeedJ, StopJ, URScriptError, parse_command
 from ppor.ur5.sim.arm import TICK, ArmState, RobotMode, SafetyMode, SimulatedArm
+from ppor.ur5.sim.monitor import SafetyMonitor
 from ppor.ur5.sim.setups import UR5_DEFAULT
 
 __all__ = [
@@ -143,6 +144,8 @@ class UR5Emulator:
         self.layout = layout_for_firmware(self.config.firmware)
         self._limits = joint_limits(self.config.limits)
         self.arm = SimulatedArm(self.config.q0, seed=self.config.seed)
+        # UR5_default's box and speed_max, watched every tick in wall time (under _arm_lock)
+        self.monitor = SafetyMonitor()
         self._arm_lock = threading.Lock()
         self._clients: list[_Client] = []
         self._clients_lock = threading.Lock()
@@ -316,13 +319,17 @@ class UR5Emulator:
                 self._commands_cv.wait(left)
 
     def packets_sent(self) -> list[tuple[int, float, int]]:
-        """Recent packets as (sequence, monotonic send time, safety mode)."""
+        """Recent packets as (sequence, monotonic send time, safety mode).
+
+        A copy made in one C call: a Python loop over the deque while the tick thread
+        appends raises "deque mutated during iteration" (``emulator stats`` did, after
+        10 minutes of packets on a loaded host)."""
         return list(self._packet_log)
 
     def stop_response(self, since: float) -> float | None:
         """Seconds from the first packet after ``since`` in a stop-worthy safety mode to the
         first stopj received after it (the controller-side view of the stop latency)."""
-        sent = [t for _, t, mode in self._packet_log if t >= since and mode not in (1, 2)]
+        sent = [t for _, t, mode in self.packets_sent() if t >= since and mode not in (1, 2)]
         if not sent:
             return None
         stop = next((c for c in self.commands(sent[0]) if c.kind == "stopj"), None)
@@ -340,7 +347,7 @@ class UR5Emulator:
             kinds[c.kind] = kinds.get(c.kind, 0) + 1
         state = self.state()
         start = cmds[0].t if cmds else math.inf
-        packets = [(seq, t) for seq, t, _ in self._packet_log if t >= start]
+        packets = [(seq, t) for seq, t, _ in self.packets_sent() if t >= start]
         sent_at = dict(packets)
         response = [c.t - sent_at[c.packet_seq] for c in cmds if c.packet_seq in sent_at]
         cmd_times = np.array([c.t for c in cmds])
@@ -408,12 +415,16 @@ class UR5Emulator:
 
     def _control(self, words: list[str]) -> str:
         if not words:
-            return "emulator: expected one of " + ", ".join((*FAULT_KINDS, "stats", "reset-stats"))
+            controls = (*FAULT_KINDS, "stats", "reset-stats", "safety")
+            return "emulator: expected one of " + ", ".join(controls)
         if words[0] == "stats":
             return json.dumps(self.stats())
         if words[0] == "stop-response":
             since = self.events[-1][0] if self.events else 0.0
             return json.dumps({"stop_response_s": self.stop_response(since)})
+        if words[0] == "safety":  # the monitor's figures since the last call, by phase
+            with self._arm_lock:
+                return json.dumps(self.monitor.take())
         if words[0] == "reset-stats":
             self.clear_commands()
             return "ok"
@@ -496,12 +507,15 @@ class UR5Emulator:
                     if isinstance(cmd, SpeedJ):
                         self.arm.speedj(cmd.qd, cmd.a, cmd.t_min)
                         self._speed_active = any(abs(v) > 0.0 for v in cmd.qd)
+                        self.monitor.command(kind, now, cmd.qd)
                     elif isinstance(cmd, StopJ):
                         self.arm.stopj(cmd.a)
                         self._speed_active = False
+                        self.monitor.command(kind, now)
                     elif isinstance(cmd, MoveJ):
                         self.arm.movej(cmd.q, cmd.a, cmd.v, cmd.t)
                         self._speed_active = False
+                        self.monitor.command(kind, now)
         record = ReceivedCommand(now, kind, line, accepted, self._packet_seq)
         with self._commands_cv:
             self._commands.append(record)
@@ -578,6 +592,7 @@ class UR5Emulator:
                 state = self.arm.tick()
                 self._controller_checks(state, now)
                 state = self.arm.state()
+                self.monitor.observe(state, now)
                 packet = self._packet(state)
             self.ticks += 1
             self._stream(packet, state.safety_mode, now)
