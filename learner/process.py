@@ -8,7 +8,6 @@ Every iteration ends with a checkpoint, so a killed learner resumes where it sto
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -19,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ppor.errors import PporError
+from ppor.learner.bus import LearnerBus
 from ppor.learner.checkpoint import (
     load_agent_state,
     load_checkpoint,
@@ -34,15 +33,12 @@ from ppor.policy.networks import Agent
 from ppor.policy.weights import agent_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import (
-    CONTROL_REPLAY_WINDOW,
     BatchRequest,
-    Control,
     OnPolicyBatch,
     Receiver,
     SampleReply,
     SampleRequest,
     new_request_id,
-    refusal_counts,
 )
 from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
@@ -156,9 +152,7 @@ class LearnerSpec:
         }  # fmt: skip
 
 
-class LearnerProcess:
-    CHECKPOINT = "learner.pt"
-
+class LearnerProcess(LearnerBus):
     def __init__(
         self,
         transport: Transport,
@@ -187,29 +181,14 @@ class LearnerProcess:
         self.wall_offset = 0.0  # wall time of earlier sessions of this run
         self.episodes = EpisodeReturns()
         self._stop = threading.Event()
-        self.ckpt = Path(spec.run_dir) / self.CHECKPOINT
-        resumed = resume and self.ckpt.exists()
-        if resumed:
-            self._resume()
-        elif self.ckpt.exists():
-            raise PporError(f"{spec.run_dir} already holds a learner checkpoint; pass --resume")
+        resumed = self.open_run_folder(Path(spec.run_dir), spec.to_dict(run), resume)
         run_dir = Path(spec.run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(spec.to_dict(run), indent=2) + "\n")
         self.progress = ProgressLog(run_dir, append=resumed, extra_fields=SERVICE_FIELDS)
-        self.node = Node(transport, run, "learner", process_id, self._stats)
+        self.open_bus(transport, run, process_id)
         self.source = RemoteReplaySource(
             transport, self.node, self.agent, self.cfg, self.rng, self._stop
         )
         self.batch_rx = Receiver(OnPolicyBatch, run=run, name="batch")
-        self.control_rx = Receiver(
-            Control, run=run, name="control", replay_window=CONTROL_REPLAY_WINDOW
-        )
-        self._weights_payload = b""
-        self._decls = [
-            transport.queryable(keys.weights_latest(run), lambda _p: self._weights_payload),
-            transport.subscribe(keys.control(run, "learner"), self._on_control),
-        ]
         self.publish_weights(stage="final")
 
     # -- weights and checkpoints --------------------------------------------------------------
@@ -263,10 +242,6 @@ class LearnerProcess:
                 "config": self.cfg.to_dict(),
             },
         )
-
-    def wall_s(self) -> float:
-        """Wall time of this run over all of the learner's sessions."""
-        return self.wall_offset + time.monotonic() - self._t0
 
     # -- loop ---------------------------------------------------------------------------------
     def next_batch(self, timeout: float = 0.5) -> OnPolicyBatch | None:
@@ -369,18 +344,6 @@ class LearnerProcess:
             )
         self.state = "done" if self.steps >= self.spec.total_steps else "stopped"
 
-    def _on_control(self, key: str, payload: bytes) -> None:
-        got = self.control_rx.receive(payload, key)
-        if got is None:
-            return
-        if got.msg.command == "stop":
-            self._stop.set()
-        elif got.msg.command == "checkpoint":
-            self.save()
-
-    def stop(self) -> None:
-        self._stop.set()
-
     def _stats(self) -> tuple[int, dict]:
         elapsed = max(1e-9, time.monotonic() - self._t0)
         values = {
@@ -391,27 +354,12 @@ class LearnerProcess:
             "updates_per_s": self.updates / elapsed,
             "sample_wait_s": self.source.wait_s if hasattr(self, "source") else 0.0,
             **{k: v for k, v in self.last_stats.items() if isinstance(v, (int, float))},
-            **refusal_counts(
-                {  # those made yet: the node may report before __init__ is done
-                    name: rx
-                    for name, rx in (
-                        ("batch", getattr(self, "batch_rx", None)),
-                        ("sample", getattr(getattr(self, "source", None), "rx", None)),
-                        ("control", getattr(self, "control_rx", None)),
-                    )
-                    if rx is not None
-                }
+            **self.refusals(
+                batch=getattr(self, "batch_rx", None),
+                sample=getattr(getattr(self, "source", None), "rx", None),
             ),
         }
         return self.version, values
-
-    def close(self) -> None:
-        """Release the bus; the last completed iteration's checkpoint is already on disk."""
-        for d in self._decls:
-            d.close()
-        self.progress.close()
-        self.node.publish_stats()
-        self.node.close()
 
 
 def row_policy_lag(version: int, policy_version: np.ndarray, per_iteration: int) -> np.ndarray:

@@ -21,7 +21,6 @@ the squashed space with the same Box its weights carry (``ActionScale``).
 
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -33,6 +32,7 @@ import numpy as np
 import torch
 
 from ppor.errors import PporError
+from ppor.learner.bus import LearnerBus
 from ppor.learner.checkpoint import (
     load_agent_state,
     load_checkpoint,
@@ -47,15 +47,11 @@ from ppor.policy.sac_networks import ActionScale
 from ppor.policy.weights import sac_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import (
-    CONTROL_REPLAY_WINDOW,
-    Control,
     Receiver,
     TransitionReply,
     TransitionRequest,
     new_request_id,
-    refusal_counts,
 )
-from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
 from ppor.replaymath.uniform import TransitionBatch
 
@@ -97,9 +93,7 @@ def updates_due(cfg: SACConfig, stored: int) -> int:
     return max(0, rounds) * cfg.gradient_steps
 
 
-class SACLearnerProcess:
-    CHECKPOINT = "learner.pt"
-
+class SACLearnerProcess(LearnerBus):
     def __init__(
         self,
         transport: Transport,
@@ -131,27 +125,12 @@ class SACLearnerProcess:
         self._t0 = time.monotonic()
         self.wall_offset = 0.0
         self._stop = threading.Event()
-        self.ckpt = Path(spec.run_dir) / self.CHECKPOINT
-        resumed = resume and self.ckpt.exists()
-        self._resumed = resumed
-        if resumed:
-            self._resume()
-        elif self.ckpt.exists():
-            raise PporError(f"{spec.run_dir} already holds a learner checkpoint; pass --resume")
+        resumed = self.open_run_folder(Path(spec.run_dir), spec.to_dict(run), resume)
         run_dir = Path(spec.run_dir)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / "config.json").write_text(json.dumps(spec.to_dict(run), indent=2) + "\n")
+        self._resumed = resumed
         self.progress = ProgressLog(run_dir, append=resumed, extra_fields=SERVICE_SAC_FIELDS)
-        self.node = Node(transport, run, "learner", process_id, self._stats)
         self.rx = Receiver(TransitionReply, run=run, name="transition reply")
-        self.control_rx = Receiver(
-            Control, run=run, name="control", replay_window=CONTROL_REPLAY_WINDOW
-        )
-        self._weights_payload = b""
-        self._decls = [
-            transport.queryable(keys.weights_latest(run), lambda _p: self._weights_payload),
-            transport.subscribe(keys.control(run, "learner"), self._on_control),
-        ]
+        self.open_bus(transport, run, process_id)
         self.publish_weights()
 
     # -- weights and checkpoints --------------------------------------------------------------
@@ -198,9 +177,6 @@ class SACLearnerProcess:
                 "config": self.cfg.to_dict(),
             },
         )
-
-    def wall_s(self) -> float:
-        return self.wall_offset + time.monotonic() - self._t0
 
     # -- the server's FIFO --------------------------------------------------------------------
     def ask(self, rows: int, timeout: float = 5.0) -> TransitionReply | None:
@@ -334,16 +310,6 @@ class SACLearnerProcess:
         self.state = "done" if self.done else "stopped"
         self.save()
 
-    def _on_control(self, key: str, payload: bytes) -> None:
-        got = self.control_rx.receive(payload, key)
-        if got is None:
-            return
-        if got.msg.command == "stop":
-            self._stop.set()
-
-    def stop(self) -> None:
-        self._stop.set()
-
     def _stats(self) -> tuple[int, dict]:
         elapsed = max(1e-9, time.monotonic() - self._t0)
         values = {
@@ -360,23 +326,6 @@ class SACLearnerProcess:
                 for k, v in self.last_stats.items()
                 if k in ("alpha", "q_mean", "value_loss", "policy_loss", "entropy")
             },
-            **refusal_counts(
-                {
-                    name: rx
-                    for name, rx in (
-                        ("transitions", getattr(self, "rx", None)),
-                        ("control", getattr(self, "control_rx", None)),
-                    )
-                    if rx is not None
-                }
-            ),
+            **self.refusals(transitions=getattr(self, "rx", None)),
         }
         return self.version, values
-
-    def close(self) -> None:
-        """Release the bus; the checkpoint of the stop is already on disk."""
-        for d in self._decls:
-            d.close()
-        self.progress.close()
-        self.node.publish_stats()
-        self.node.close()
