@@ -23,7 +23,10 @@ bench = typer.Typer(help="Benchmarks that print timing figures.", no_args_is_hel
 app.add_typer(
     bench,
     name="bench",
-    help="Benchmarks: recompute, learner, ess, env, floor, ur5-link, service, fleet.",
+    help=(
+        "Benchmarks and campaigns: recompute, learner, ess, env, floor, ur5-link, service, "
+        "fleet, chaos, fuzz, partition, safety."
+    ),
 )
 
 
