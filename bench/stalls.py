@@ -106,8 +106,9 @@ def _probe_main(
     steal = StealCounter(watch_cpu) if watch_cpu >= 0 else None
     stolen = steal.read() if steal is not None else None
     ready.set()
+    parent = os.getppid()
     due = time.perf_counter_ns() + period_ns
-    while not stop.is_set():
+    while not stop.is_set() and os.getppid() == parent:  # a killed bench leaves no probe
         time.sleep(max(0, due - time.perf_counter_ns()) / 1e9)
         now = time.perf_counter_ns()
         late = now - due
