@@ -15,8 +15,11 @@ from ppor.protocol.chunk_log import ChunkLog
 ZERO = (
     "acked_rows_lost", "acked_chunks_not_in_audit", "rows_stored_twice", "rows_stored_not_made",
     "rows_stored_differ", "batch_digest_mismatches", "batches_skipped", "optimiser_steps_wrong",
-    "crashes", "actor_missed_at_learner_kills", "actor_missed_at_replay_kills",
+    "crashes", "actor_held_s_at_learner_kills", "actor_held_s_at_replay_kills",
 )  # fmt: skip
+# The actor never waits for a killed learner or replay server (held 0 s). Its overruns in
+# those windows are timing, which the shared test machine can disturb: `ppor bench chaos`
+# reports them (docs/results/faults.md), this test does not assert them.
 
 
 def test_the_schedule_kills_every_role_before_any_twice_and_is_seeded() -> None:
