@@ -188,6 +188,7 @@ class ActorLoop:
         self._low = np.asarray(env.action_space.low, np.float32)
         self._high = np.asarray(env.action_space.high, np.float32)
         self._clipped = np.empty(self.act_dim, np.float32)
+        self._finite = np.empty(self.act_dim, bool)  # the per-cycle check writes here, no alloc
         # what replaces a non-finite action: zero (for velocity control: hold), in the box
         self._safe = np.clip(np.zeros(self.act_dim, np.float32), self._low, self._high)
         self.rng = np.random.default_rng(cfg.seed)
@@ -427,7 +428,7 @@ class ActorLoop:
                 self._arrival_ns[self.arrivals % len(self._arrival_ns)] = ns
                 self.arrivals += 1
                 self._arrival_pending = None
-        if not (np.isfinite(action).all() and math.isfinite(logp)):
+        if not (np.isfinite(action, out=self._finite).all() and math.isfinite(logp)):
             self._step_non_finite(t_act - t0)
             return
         np.clip(action, self._low, self._high, out=self._clipped)

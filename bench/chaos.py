@@ -100,6 +100,11 @@ class StatsLog:
             return [v for t, v in self.actor if t0 <= t <= t1]
 
 
+def delta(before: dict[str, Any], after: dict[str, Any], names: tuple[str, ...]) -> float:
+    """How much the counters ``names`` of one actor session's Stats grew between two."""
+    return sum(float((after.get(k) or 0) - (before.get(k) or 0)) for k in names)
+
+
 def cycles_missed(stats: list[dict[str, Any]], dt: float) -> dict[str, float]:
     """Overruns and held time within one window of one actor session's Stats."""
     nan = {"overruns": float("nan"), "held_s": float("nan"), "missed": float("nan")}
@@ -110,8 +115,7 @@ def cycles_missed(stats: list[dict[str, Any]], dt: float) -> dict[str, float]:
         return nan
     if (b.get("cycles") or 0) < (a.get("cycles") or 0):  # another session: not comparable
         return nan
-    over = float((b.get("overruns") or 0) - (a.get("overruns") or 0))
-    held = sum(float((b.get(k) or 0.0) - (a.get(k) or 0.0)) for k in HELD)
+    over, held = delta(a, b, ("overruns",)), delta(a, b, HELD)
     return {"overruns": over, "held_s": held, "missed": over + np.ceil(held / dt - 1e-9)}
 
 
@@ -218,7 +222,7 @@ def audit_learner(folder: Path, run: str, batch_size: int) -> dict[str, int]:
 def command(
     kills: int = typer.Option(6, min=1, help="kills in the campaign"),
     seconds: float = typer.Option(240.0, min=30.0, help="length of the service run"),
-    seed: int = typer.Option(0, help="seed of the kill schedule (and of the run)"),
+    seed: int = typer.Option(0, min=0, help="seed of the kill schedule (and of the run)"),
     clock: str = typer.Option("realtime", help="realtime (cycles missed are measurable) or fast"),
     batch_size: int = typer.Option(200, min=10, help="the learner's batch (small: many batches)"),
     out: Path | None = typer.Option(None, help="run folder (default: a temporary one)"),

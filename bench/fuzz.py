@@ -133,7 +133,7 @@ def _templates(run: str, obs_dim: int, act_dim: int) -> dict[str, bytes]:
 
 
 def command(
-    seed: int = typer.Option(0, help="seed of the garbage"),
+    seed: int = typer.Option(0, min=0, help="seed of the garbage"),
     out: Path | None = typer.Option(None, help="run folder (default: a temporary one)"),
     json_out: bool = typer.Option(False, "--json", help="one JSON line"),
 ) -> None:

@@ -28,8 +28,9 @@ from typing import Any
 
 import typer
 
-from ppor.bench.chaos import HELD, audit_rows
+from ppor.bench.chaos import HELD, audit_rows, delta
 from ppor.bench.common import report
+from ppor.errors import PporError
 from ppor.protocol import keys
 from ppor.protocol.messages import Receiver, Stats
 from ppor.protocol.transport import free_port
@@ -112,17 +113,18 @@ def command(
     json_out: bool = typer.Option(False, "--json", help="one JSON line"),
 ) -> None:
     """Partition the actor from the hub for each length, heal, and report what it cost."""
-    lengths = [float(x) for x in cuts.split(",") if x.strip()]
+    try:
+        lengths = [float(x) for x in cuts.split(",") if x.strip()]
+    except ValueError:
+        raise PporError(f"--cuts takes seconds like 5,30,120, not {cuts!r}") from None
+    if not lengths or min(lengths) <= 0:
+        raise PporError(f"--cuts takes positive seconds like 5,30,120, not {cuts!r}")
     payload = run_partitions(lengths, out)
     rows = [(k, str(v)) for k, v in payload.items() if k not in ("bench", "cuts")]
     rows += [
         (f"cut {c['cut_s']:.0f} s", str({k: v for k, v in c.items()})) for c in payload["cuts"]
     ]
     report("partition", rows, payload, json_out)
-
-
-def delta(before: dict[str, Any], after: dict[str, Any], names: tuple[str, ...]) -> float:
-    return sum(float((after.get(k) or 0) - (before.get(k) or 0)) for k in names)
 
 
 def steps_per_s(stats: list[tuple[float, dict[str, Any]]], span_s: float = 20.0) -> float:

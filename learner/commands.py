@@ -47,7 +47,11 @@ def build_sac_config(env: str, preset: str | None, knobs: dict | None = None):
 def build_train_config(env: str, variant: str | None, preset: str | None, knobs: dict | None):
     """(variant, preset name, config) of ``ppor train``: a SAC preset implies variant sac,
     and a preset of the other family than ``--variant`` is refused."""
+    from ppor.learner.presets import VARIANTS
+
     is_sac_preset = preset in SAC_PRESETS
+    if variant is not None and variant not in (*VARIANTS, "sac"):
+        raise PporError(f"unknown variant {variant!r} (choose from {', '.join(VARIANTS)}, sac)")
     if variant is None:
         variant = "sac" if is_sac_preset else "replay"
     if variant == "sac":
