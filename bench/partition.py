@@ -207,6 +207,8 @@ def run_partitions(lengths: list[float], out: Path | None) -> dict[str, Any]:
                 "weights_back_after_s": w_back,
                 "rollouts_delivered_after_s": rows_back,
                 "unacked_at_heal": after.get("unacked"),
+                # chunks made in the cut cannot be acked, so they are resent: the actor kept them
+                "actor_resent_over_cut": delta(before, after, ("resent",)),
             })  # fmt: skip
     finally:
         sub.close()

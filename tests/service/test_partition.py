@@ -35,14 +35,17 @@ def test_the_cut_drops_connections_refuses_new_ones_and_heals() -> None:
 
 
 def test_a_partitioned_actor_acts_on_and_its_rollouts_and_weights_come_back(tmp_path) -> None:
-    got = run_partitions([6.0], tmp_path / "run")
+    # 12 s: longer than an episode and its reset (7.5 s), so a chunk is made in the cut
+    got = run_partitions([12.0], tmp_path / "run")
     (cut,) = got["cuts"]
     # it kept acting at its rate through the cut, with the weights it had, never held
     # (the expected count is rough: the rate over the last 20 s, resets included)
     assert cut["actor_steps_over_cut"] >= 0.5 * cut["actor_steps_expected"] > 0, cut
     assert cut["actor_overruns_over_cut"] == 0 and cut["actor_held_s_over_cut"] == 0, cut
     assert cut["status_dead_s"] >= 3.0, cut  # the console showed the partition
-    assert cut["unacked_at_heal"] > 0, cut  # it kept what it could not deliver
+    # it kept what it could not deliver, and resent it (how many are still unacked when the
+    # first Stats after the heal come depends on whether the resends beat them)
+    assert cut["actor_resent_over_cut"] > 0, cut
     for back in ("stats_back_after_s", "weights_back_after_s", "rollouts_delivered_after_s"):
         assert cut[back] == cut[back] and cut[back] < 60, (back, cut)  # not NaN: it came back
     assert got["acked_rows_lost"] == 0 and got["rows_stored_twice"] == 0
