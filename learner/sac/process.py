@@ -252,8 +252,10 @@ class SACLearnerProcess(LearnerBus):
         log.info("resumed weights go out as v%d (%d steps to catch up)", self.version, behind)
 
     def _maybe_log(self) -> None:
-        """A progress row and a checkpoint for each ``batch_size`` transitions now covered
-        by the updates they were due."""
+        """A checkpoint and a progress row for each ``batch_size`` transitions now covered
+        by the updates they were due. The checkpoint goes first (as in the PPO learner), so
+        a row on disk always has its checkpoint: a reader who sees the row reads the state
+        it reports, and a learner killed between the two resumes without a duplicate row."""
         b = self.cfg.batch_size
         while True:
             nxt = (self.iteration + 1) * b
@@ -265,7 +267,6 @@ class SACLearnerProcess(LearnerBus):
                 return
             self.iteration += 1
             self._write_row(nxt)
-            self.save()
 
     def _write_row(self, steps: int) -> None:
         now = self.wall_s()
@@ -280,6 +281,7 @@ class SACLearnerProcess(LearnerBus):
             steps_per_s=(steps - self.steps) / max(dt, 1e-9), wall_s=now,
         )  # fmt: skip
         self.steps = steps
+        self.save()
         self.progress.write(stats)
         self.last_stats = stats
         self.node.publish_stats()

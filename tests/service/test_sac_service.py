@@ -37,8 +37,10 @@ def test_killed_sac_learner_does_not_stall_the_actor_and_resumes_its_state(tmp_p
         saved = load_checkpoint(p.out / "learner.pt")
         time.sleep(1.5)
         version, steps = watch.get("actor", "policy_version"), watch.get("actor", "steps")
-        time.sleep(4.0)
-        assert watch.get("actor", "steps") > steps + 50  # 25 Hz, with the weights it had
+        # 7 s hold at most one reset (2.5 s: stop wait and the 2 s movej, no steps), so at
+        # 25 Hz at least 4.5 s of stepping, 112 steps, with the weights it had
+        time.sleep(7.0)
+        assert watch.get("actor", "steps") > steps + 50
         assert watch.get("actor", "policy_version") == version
         assert svc.procs["actor"].poll() is None
         n_before = len(weights)
