@@ -52,9 +52,30 @@ def test_speedj_respects_the_acceleration_limit_and_reaches_the_speed() -> None:
     assert np.allclose(states[-1].qd_target, qd)
     t_reach = next(s.time for s in states if np.allclose(s.qd_target, qd))
     assert t_reach == pytest.approx(0.3 / a, abs=TICK)
-    # The physics follows the target closely.
-    assert np.abs(states[-1].qd_actual - qd).max() < 5e-3
-    assert np.abs(states[-1].q_actual - states[-1].q_target).max() < 2e-3
+    # The physics follows the target.
+    assert np.abs(states[-1].qd_actual - qd).max() < 1e-9
+    assert np.abs(states[-1].q_actual - states[-1].q_target).max() < 1e-9
+
+
+def test_the_servo_follows_the_target_and_never_outruns_it() -> None:
+    """Random speedj sequences on all six joints (reversals, holds of 1 to 20 commands):
+    q_actual is q_target at every tick, and no joint ever moves faster than its target's
+    fastest speed within the tick and the one before (a lagging servo catching up would)."""
+    rng = np.random.default_rng(7)
+    arm = SimulatedArm()
+    speed = 0.3
+    worst_err, worst_ratio, prev = 0.0, 0.0, arm.state()
+    for _ in range(120):
+        qd = speed * rng.choice([-1.0, -0.5, 0.0, 0.5, 1.0], size=6)
+        arm.speedj(qd, float(rng.choice([0.5, 1.4, 3.0])), 0.008)
+        for _ in range(5 * int(rng.integers(1, 21))):
+            s = arm.tick()
+            bound = np.maximum(np.abs(s.qd_target), np.abs(prev.qd_target))
+            worst_ratio = max(worst_ratio, float((np.abs(s.qd_actual) - bound).max()))
+            worst_err = max(worst_err, float(np.abs(s.q_actual - s.q_target).max()))
+            prev = s
+    assert worst_err < 1e-9
+    assert worst_ratio <= 1e-12
 
 
 def test_stopj_decelerates_to_rest_at_the_given_rate() -> None:

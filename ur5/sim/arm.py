@@ -3,11 +3,21 @@
 What is modelled is what a client of the UR controller sees: each 8 ms tick the controller's
 trajectory generator advances the joint *target* (``q_target``, ``qd_target``) according to
 the active URScript command, and the joint servos make the arm follow it. Here the target
-generator is exact controller logic and the servos are real MuJoCo physics: PD position
-servos with velocity feed-forward on a model with UR's link masses and gravity compensation,
-stepped twice per tick (4 ms) with the reference interpolated within the tick. So
-``q_actual`` trails ``q_target`` slightly (about 1e-4 rad cruising, 1e-3 rad accelerating), as
-on the robot. At standstill the servo holds the target exactly, so rests repeat bit for bit.
+generator is exact controller logic and the servos are real MuJoCo physics on a model with
+UR's link masses and gravity compensation, stepped twice per tick (4 ms). Each joint gets
+the controller's model-based feed-forward torque (what RTDE reports as ``target_moment``):
+from the arm's own mass matrix, bias and passive forces, the torque with which the
+integrator's implicit step lands on the reference (within the joint torque limits). PD
+position servos act on whatever that model does not predict, such as a torque limit reached.
+
+The reference within a tick is the target's own curve: a cubic through both ends' positions
+and speeds, exact for the constant accelerations of speedj and stopj. Each physics step
+moves the arm by exactly that curve's chord. So ``q_actual`` equals ``q_target`` at every
+tick to rounding, and ``qd_actual`` is the target's mean speed over the last 4 ms. It never
+exceeds the fastest target speed around it. A servo that lags its target and then catches
+up would exceed it: the PD servo without feed-forward, used before, ran 4 % over a speedj's
+speed after each ramp. At standstill the servo holds the target exactly, so rests repeat
+bit for bit.
 
 Command semantics (chosen to match how SenseAct drives the robot):
 
@@ -38,11 +48,18 @@ import mujoco
 import numpy as np
 
 from ppor.ur5.sim.kinematics import forward_position
-from ppor.ur5.sim.model import SERVO_KP, SERVO_KV, TIMESTEP, load_model
+from ppor.ur5.sim.model import SERVO_KP, SERVO_KV, TIMESTEP, TORQUE_LIMIT, load_model
 from ppor.ur5.sim.setups import UR5_DEFAULT
 
 TICK = 0.008
 SUBSTEPS = round(TICK / TIMESTEP)
+# Cubic Hermite weights of the substep boundaries inside a tick, s = k / SUBSTEPS:
+# q(s) = H00 q0 + H10 T qd0 + H01 q1 + H11 T qd1 (k = 1 .. SUBSTEPS - 1).
+_S = np.arange(1, SUBSTEPS) / SUBSTEPS
+_HERMITE = np.stack(
+    [2 * _S**3 - 3 * _S**2 + 1, (_S**3 - 2 * _S**2 + _S) * TICK, -2 * _S**3 + 3 * _S**2,
+     (_S**3 - _S**2) * TICK], axis=1,
+)  # fmt: skip
 JOINT_SPEED_LIMIT = np.full(6, math.pi)
 STOP_DECELERATION = 10.0
 _AT_REST = 1e-9
@@ -178,6 +195,14 @@ class SimulatedArm:
         self._site = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SITE, "flange")
         self._rng = np.random.default_rng(seed)
         self._kv_over_kp = np.array(SERVO_KV) / np.array(SERVO_KP)
+        self._torque_high = np.array(TORQUE_LIMIT)
+        self._torque_low = -self._torque_high
+        self._q_sub = np.zeros((SUBSTEPS + 1, 6))  # the reference at the substep boundaries
+        self._qd_prev = np.zeros(6)
+        self._v_ref = np.zeros(6)  # the speed the arm has on the reference now
+        self._v_next = np.zeros(6)
+        self._acc = np.zeros(6)
+        self._h_damping = TIMESTEP * (np.array(SERVO_KV) + self.model.dof_damping)
         self._quat = np.zeros(4)
         q_start = UR5_DEFAULT.q_ref if q0 is None else _as_vec6(q0, "q0")
         self._q_t = q_start.astype(float).copy()
@@ -186,8 +211,6 @@ class SimulatedArm:
         self._dv = np.zeros(6)
         self._qdd_nonzero = False
         self._dq_mid = np.zeros(6)
-        self._q_prev = np.zeros(6)
-        self._dq_sub = np.zeros(6)
         self._qd_cmd = np.zeros(6)
         self._accel = 1.4
         self._mode = "idle"  # idle | speed | move
@@ -309,8 +332,9 @@ class SimulatedArm:
         return self._state
 
     def _step_tick(self) -> None:
-        q_prev = self._q_prev
-        q_prev[:] = self._q_t
+        q_sub = self._q_sub
+        q_sub[0] = self._q_t
+        self._qd_prev[:] = self._qd_t
         self._advance_target()
         d = self.data
         if self._settled():
@@ -319,21 +343,37 @@ class SimulatedArm:
             d.qpos[:] = self._q_t
             d.qvel[:] = 0.0
             d.ctrl[:] = self._q_t
+            d.qfrc_applied[:] = 0.0
+            self._v_ref[:] = 0.0
             self._ticks += 1
             return
-        # The servo reference is interpolated within the tick, as a joint controller's is
-        # (each substep sees the reference at its start); a staircase reference would make
-        # the joint speed saw-tooth at 125 Hz.
-        step = self._dq_sub
-        np.subtract(self._q_t, q_prev, out=step)
-        step *= 1.0 / SUBSTEPS
-        ctrl = d.ctrl
-        np.multiply(self._qd_t, self._kv_over_kp, out=ctrl)
-        ctrl += q_prev
-        model = self.model
-        for _ in range(SUBSTEPS):
-            mujoco.mj_step(model, d)
-            ctrl += step
+        q_sub[SUBSTEPS] = self._q_t
+        for k, (h00, h10, h01, h11) in enumerate(_HERMITE, start=1):
+            np.multiply(q_sub[0], h00, out=q_sub[k])
+            q_sub[k] += h10 * self._qd_prev
+            q_sub[k] += h01 * self._q_t
+            q_sub[k] += h11 * self._qd_t
+        model, ctrl, ff = self.model, d.ctrl, d.qfrc_applied
+        v_ref, v_next, acc = self._v_ref, self._v_next, self._acc
+        for k in range(SUBSTEPS):
+            # this step's chord: semi-implicit Euler moves q by TIMESTEP * the new speed
+            np.subtract(q_sub[k + 1], q_sub[k], out=v_next)
+            v_next *= 1.0 / TIMESTEP
+            np.multiply(v_ref, self._kv_over_kp, out=ctrl)  # PD: zero on the reference
+            ctrl += q_sub[k]
+            np.subtract(v_next, v_ref, out=acc)
+            acc *= 1.0 / TIMESTEP
+            mujoco.mj_step1(model, d)  # M, bias and passive forces at the arm's state
+            # the torque that makes the integrator's implicit step land on v_next:
+            # (M + h D) acc + bias - passive, D the joint and servo damping it treats implicitly
+            mujoco.mj_mulM(model, d, ff, acc)
+            np.multiply(acc, self._h_damping, out=v_ref)
+            ff += v_ref
+            ff += d.qfrc_bias
+            ff -= d.qfrc_passive
+            np.clip(ff, self._torque_low, self._torque_high, out=ff)
+            mujoco.mj_step2(model, d)
+            v_ref[:] = v_next
         self._ticks += 1
 
     def _settled(self) -> bool:
