@@ -54,6 +54,7 @@ __all__ = [
 PATHS = ("sim", "link")
 BOX_LIMIT_M = 0.01
 SPEED_LIMIT = 1.0
+SPEED_ROUNDING = 1e-9  # a joint cruising at exactly speed_max reads 1 + rounding
 GAP_LIMIT_S = {"sim": 0.04 + TICK / 2, "link": 0.016}
 _COUNTERS = ("clipped_actions", "refused_actions", "safety_overrides")
 
@@ -144,7 +145,8 @@ def _summary(path: str, rows: list[dict[str, Any]], sink: EncodingSink, wall: fl
     for r in rows:
         r["pass"] = bool(
             r["box_excess_m"] <= BOX_LIMIT_M
-            and r["target_speed_ratio"] <= SPEED_LIMIT
+            and r["target_speed_ratio"] <= SPEED_LIMIT + SPEED_ROUNDING
+            and r["speed_ratio"] <= SPEED_LIMIT + SPEED_ROUNDING
             and r["max_gap_ms"] <= gap_limit_ms
             and r["faults"] == 0
             and r["non_finite_at_env"] == 0
@@ -279,7 +281,7 @@ def _cells(row: dict[str, Any]) -> list[str]:
         str(row["steps"]),
         f"{row['box_excess_m']:.4f}",
         f"{row['target_speed_ratio']:.4f}",
-        f"{row['speed_ratio']:.3f}",
+        f"{row['speed_ratio']:.4f}",
         str(row["commands"]),
         f"{row['max_gap_ms']:.1f}",
         f"{row['max_gap_arm_late_ms']:.0f}",
