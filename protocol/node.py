@@ -37,7 +37,8 @@ def open_transport(
     While the hub is not up, a client retries every ``every_s`` for at most ``retry_s``
     seconds (None: until ``stop`` is set). A config file zenoh refuses fails at once.
     ``router`` opens the hub itself in router mode (default listen: tcp/127.0.0.1:7447),
-    with a config file too, whose other settings stay as written.
+    with a config file too, whose other settings stay as written (scouting it leaves unset
+    is off, see `make_config`).
     """
     listen = list(listen or [])
     connect = list(connect or [])

@@ -194,6 +194,9 @@ def _safe(fn: Callable[..., Any], what: str) -> Callable[..., None]:
 # zenoh
 
 
+SCOUTING_KEYS = ("scouting/multicast/enabled", "scouting/gossip/enabled")
+
+
 def make_config(
     listen: Sequence[str] | None = None,
     connect: Sequence[str] | None = None,
@@ -201,13 +204,15 @@ def make_config(
     *,
     mode: str | None = None,
 ) -> zenoh.Config:
-    """The session config: safe loopback defaults, or the user's file untouched.
+    """The session config: safe loopback defaults, or the user's file.
 
     Without `config_file`: `mode` (peer by default), multicast and gossip scouting off,
     listen on `listen` (default: `DEFAULT_ENDPOINT` when nothing is given to connect to,
     none otherwise), connect to `connect`. Never zenoh's own default, which listens on
     every interface and scouts by multicast. With `config_file` (routers, TLS, auth), only
     endpoints given explicitly here are added on top of it, and `mode` only when given.
+    Nothing scouts unless the file says so: a file that leaves `scouting.multicast.enabled`
+    or `scouting.gossip.enabled` unset gets it off, not zenoh's default (on).
 
     A router (`mode="router"`) must listen on explicit addresses: zenoh's router default,
     and `0.0.0.0` or `[::]`, listen on every interface, so they are refused.
@@ -219,14 +224,17 @@ def make_config(
         if config_file is not None:
             cfg = zenoh.Config.from_file(config_file)
             in_file = False
+            for key in SCOUTING_KEYS:
+                if json.loads(cfg.get_json(key)) is None:  # unset: zenoh would scout
+                    cfg.insert_json5(key, "false")
             if mode is not None:
                 cfg.insert_json5("mode", json.dumps(mode))
         else:
             mode = mode or "peer"
             cfg = zenoh.Config()
             cfg.insert_json5("mode", json.dumps(mode))
-            cfg.insert_json5("scouting/multicast/enabled", "false")
-            cfg.insert_json5("scouting/gossip/enabled", "false")
+            for key in SCOUTING_KEYS:
+                cfg.insert_json5(key, "false")
             if listen is None:
                 listen = [DEFAULT_ENDPOINT] if not connect and mode != "client" else []
             if connect is None:

@@ -9,9 +9,10 @@ resend unacknowledged chunks).
 
 Without ``--zenoh-config`` it listens on ``tcp/127.0.0.1:7447`` (or the ``--listen``
 endpoints) with multicast and gossip scouting off. With a file, the file is used as
-written except the mode, which is always ``router``, and ``listen.endpoints``, which
-``--listen`` replaces. A router that would listen on zenoh's default (every interface),
-``0.0.0.0`` or ``[::]`` is refused. It runs until SIGINT or SIGTERM and exits 0.
+written except the mode, which is always ``router``, ``listen.endpoints``, which
+``--listen`` replaces, and scouting the file leaves unset, which is off. A router that
+would listen on zenoh's default (every interface), ``0.0.0.0`` or ``[::]`` is refused. It
+runs until SIGINT or SIGTERM and exits 0.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from ppor.protocol import keys
 from ppor.protocol.messages import (
@@ -273,11 +274,30 @@ def test_user_config_file_is_not_overridden(tmp_path: Path) -> None:
     cfg = make_config(config_file=str(f))
     assert json.loads(cfg.get_json("mode")) == "client"
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/10.0.0.1:7447"]
-    assert json.loads(cfg.get_json("scouting/gossip/enabled")) is None  # ours not injected
+    # what the file says is kept; what it leaves unset of scouting is off, not zenoh's "on"
+    assert json.loads(cfg.get_json("scouting/gossip/enabled")) is False
     cfg = make_config(connect=["tcp/127.0.0.1:9"], config_file=str(f))  # explicit flags win
     assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:9"]
     with pytest.raises(TransportError):
         make_config(config_file=str(tmp_path / "missing.json5"))
+
+
+def test_a_config_file_scouts_only_where_it_says_so(tmp_path: Path) -> None:
+    """A file silent on scouting gets it off; a file that turns it on keeps it on."""
+    silent = tmp_path / "silent.json5"
+    silent.write_text('{ mode: "peer", listen: { endpoints: ["tcp/127.0.0.1:7447"] } }\n')
+    assert (
+        json.loads(zenoh.Config.from_file(str(silent)).get_json("scouting/multicast/enabled"))
+        is None
+    )
+    cfg = make_config(config_file=str(silent))
+    for key in ("scouting/multicast/enabled", "scouting/gossip/enabled"):
+        assert json.loads(cfg.get_json(key)) is False
+    loud = tmp_path / "loud.json5"
+    loud.write_text("{ scouting: { multicast: { enabled: true }, gossip: { enabled: true } } }\n")
+    cfg = make_config(config_file=str(loud))
+    for key in ("scouting/multicast/enabled", "scouting/gossip/enabled"):
+        assert json.loads(cfg.get_json(key)) is True
 
 
 def test_a_router_listens_on_explicit_addresses_only(tmp_path: Path) -> None:
