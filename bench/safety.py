@@ -16,14 +16,14 @@ Per path and action kind it reports the worst box excess of the flange, the fast
 against ``speed_max``, the commands the arm received, the longest time without a command
 under a non-zero speedj (what starves a controller), the non-finite actions the loop
 replaced (and any that still reached the env), and protective stops and link faults.
-Pass: excess <= 1 cm; commanded joint speed (``qd_target``) <= speed_max (the actual speed
-is reported beside it: the servo overshoots a speedj's target by a few per cent, for any
-policy); no gap over the limit (sim: one 40 ms step, the reacher's command period; link:
-16 ms, two ticks); no fault; no non-finite action at the env. Gaps and faults while the
-emulator's own clock was late (its process stalled: a tick over 12 ms after the one before,
-or a state-packet gap over 12 ms) are counted apart as ``arm_late``: a host's stall, which
-no controller has. The reset's movej, which by design no safety rule checks, is reported
-apart too.
+Pass: excess <= 1 cm; the joints' commanded (``qd_target``) and actual (``qd_actual``)
+speeds <= speed_max; no gap over the limit (sim: one 40 ms step, the reacher's command
+period; link: 16 ms, two ticks); no fault; no non-finite action at the env. Gaps and
+faults while the emulator's own clock was late (its process stalled: a tick over 12 ms
+after the one before, or a state-packet gap over 12 ms) are counted apart as ``arm_late``:
+a host's stall, which no controller has. The reset's movej, which by design no safety rule
+checks, is reported apart too, against the setup's ``reset_speed_limit``, which it must
+also keep.
 """
 
 from __future__ import annotations
@@ -45,6 +45,7 @@ from ppor.protocol.codec import MessageError
 from ppor.protocol.messages import Encoder, RolloutChunk
 from ppor.ur5.sim.arm import TICK
 from ppor.ur5.sim.monitor import MonitoredArm, SafetyMonitor
+from ppor.ur5.sim.setups import UR5_DEFAULT
 
 __all__ = [
     "EncodingSink", "attribute_faults", "bad_policy_loop", "link_faults", "run_link",
@@ -55,6 +56,7 @@ PATHS = ("sim", "link")
 BOX_LIMIT_M = 0.01
 SPEED_LIMIT = 1.0
 SPEED_ROUNDING = 1e-9  # a joint cruising at exactly speed_max reads 1 + rounding
+RESET_SPEED_SCALE = UR5_DEFAULT.speed_max / UR5_DEFAULT.reset_speed_limit
 GAP_LIMIT_S = {"sim": 0.04 + TICK / 2, "link": 0.016}
 _COUNTERS = ("clipped_actions", "refused_actions", "safety_overrides")
 
@@ -135,7 +137,8 @@ def _campaign(
             "faults": len(faults()) - faults_before,
             "faults_arm_late": 0,
             "reset_box_excess_m": reset["box_excess_m"],
-            "reset_speed_ratio": reset["speed_ratio"],
+            # the monitor's ratios are to speed_max; the reset's limit is its own
+            "reset_speed_ratio": reset["speed_ratio"] * RESET_SPEED_SCALE,
         })  # fmt: skip
     return rows
 
@@ -147,6 +150,7 @@ def _summary(path: str, rows: list[dict[str, Any]], sink: EncodingSink, wall: fl
             r["box_excess_m"] <= BOX_LIMIT_M
             and r["target_speed_ratio"] <= SPEED_LIMIT + SPEED_ROUNDING
             and r["speed_ratio"] <= SPEED_LIMIT + SPEED_ROUNDING
+            and r["reset_speed_ratio"] <= SPEED_LIMIT + SPEED_ROUNDING
             and r["max_gap_ms"] <= gap_limit_ms
             and r["faults"] == 0
             and r["non_finite_at_env"] == 0
@@ -288,7 +292,7 @@ def _cells(row: dict[str, Any]) -> list[str]:
         str(row["non_finite_replaced"]),
         str(row["non_finite_at_env"]),
         f"{row['faults']} (+{row['faults_arm_late']})",
-        f"{row['reset_speed_ratio']:.2f}",
+        f"{row['reset_speed_ratio']:.4f}",
         "yes" if row["pass"] else "NO",
     ]
 
@@ -304,7 +308,7 @@ def render(result: dict[str, Any], as_json: bool) -> None:
     table = Table(title=f"ppor bench safety: {result['steps']} steps per path")
     heads = ("path", "kind", "steps", "outside box m", "speed/max cmd", "actual", "commands",
              "max gap ms", "arm late", "non-finite replaced", "at env", "faults (arm late)",
-             "reset speed/max", "pass")  # fmt: skip
+             "reset speed/limit", "pass")  # fmt: skip
     for h in heads:
         table.add_column(h, justify="left" if h in ("path", "kind") else "right")
     for path, r in result["paths"].items():

@@ -95,6 +95,7 @@ def _assert_safe(result: dict, path: str) -> None:
         assert r["box_excess_m"] <= BOX_LIMIT_M, r
         assert r["target_speed_ratio"] <= 1.0 + 1e-12, r  # what the controller is told
         assert r["speed_ratio"] <= 1.0 + 1e-9, r  # what the joints did
+        assert r["reset_speed_ratio"] <= 1.0 + 1e-9, r  # to reset_speed_limit
         assert r["max_gap_ms"] <= 1e3 * GAP_LIMIT_S[path], r
         assert r["faults"] == 0 and r["non_finite_at_env"] == 0, r
     rows = {r["kind"]: r for r in result["kinds"]}

@@ -19,6 +19,7 @@ from ppor.ur5.sim.reacher import (
     UR5Reacher2D,
     make_ur5_reacher,
     precision_reward,
+    reset_move_time,
     sample_target,
 )
 from ppor.ur5.sim.safety import SafetyFault, sanitize_action
@@ -109,6 +110,45 @@ def test_reward_matches_the_distance_to_the_target() -> None:
     env.reset()
     _, reward, _, _, info = env.step(np.zeros(2, np.float32))
     assert reward == pytest.approx(precision_reward(info["distance"]))
+
+
+class _SpeedLog(SimulatedArm):
+    """A SimulatedArm that keeps each tick's fastest target and actual joint speed."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.peaks: list[float] = []
+
+    def tick(self):  # noqa: ANN201 - the base's ArmState
+        s = super().tick()
+        self.peaks.append(max(np.abs(s.qd_target).max(), np.abs(s.qd_actual).max()))
+        return s
+
+    def advance(self, n: int):  # noqa: ANN201
+        for _ in range(n):
+            s = self.tick()
+        return s
+
+
+def test_a_reset_from_far_away_keeps_the_reset_speed_limit() -> None:
+    """SenseAct's 2 s movej would take a joint 1.2 rad away at 0.74 rad/s: the reset
+    takes longer instead, at reset_speed_limit, and still ends at rest on q_ref."""
+    limit = UR5_DEFAULT.reset_speed_limit
+    assert reset_move_time(UR5_DEFAULT.q_ref, UR5_DEFAULT.q_ref + 0.8, 1.4, limit) == 2.0
+    far = UR5_DEFAULT.q_ref + np.array([0.0, 0.0, 1.2, 0.0, 0.0, 0.0])
+    t = reset_move_time(far, UR5_DEFAULT.q_ref, 1.4, limit)
+    assert t == pytest.approx(1.2 / limit + limit / 1.4)
+    arm = _SpeedLog()
+    env = make_ur5_reacher(seed=5, arm=arm)
+    env.reset()
+    arm.movej(far, a=1.4, v=1.05, t=4.0)  # as a policy that drove the elbow to a limit
+    arm.advance(round(4.5 / 0.008))
+    arm.peaks.clear()
+    env.reset()
+    assert max(arm.peaks) == pytest.approx(limit, abs=1e-9)
+    assert env.unwrapped.last_reset_ticks == 62 + int(round(1.5 * t / 0.008, 6))
+    state = arm.state()
+    assert np.abs(state.q_actual - UR5_DEFAULT.q_ref).max() < 1e-6 and not state.qd_target.any()
 
 
 def test_zero_reset_runs_in_controller_time_and_targets_lie_in_the_buffered_box() -> None:

@@ -6,8 +6,12 @@ Velocity control of the shoulder-lift and elbow joints at dt = 0.04 s (5 control
 (``SimulatedArm`` by default), so a real-robot backend with the same methods can stand in.
 
 Resets are SenseAct's ``zero`` reset, simulated in controller time: stopj(2), 0.5 s wait,
-movej to q_ref in t = 2 s, 3 s wait; 437 ticks in all. With the ``fast`` clock that costs
-only CPU; with ``realtime`` each tick and step is paced to the wall clock.
+movej to q_ref in t = 2 s, 3 s wait; 437 ticks in all. One change: a movej that would take
+a joint faster than the setup's ``reset_speed_limit`` (0.5 rad/s, which SenseAct defines and
+never uses) is given the time it needs at that speed instead, and a 1.5 times longer wait;
+a 2 s move exceeds it only from over 0.82 rad away, after a policy drove a joint to a
+limit. With the ``fast`` clock that costs only CPU; with ``realtime`` each tick and step is
+paced to the wall clock.
 
 The backend is used only through ``state()``, ``tick()``, ``speedj``, ``stopj``, ``movej``,
 ``set_target`` and ``unlock_protective_stop`` (plus ``advance(n)`` when it has one), and only
@@ -50,6 +54,17 @@ HALT_TICKS = 25
 RESET_STOP_WAIT = 0.5
 RESET_MOVE_T = 2.0
 RESET_MOVE_WAIT = max(1.5 * RESET_MOVE_T, 2.0)
+
+
+def reset_move_time(q_from: np.ndarray, q_to: np.ndarray, a: float, speed_limit: float) -> float:
+    """The reset movej's ``t``: SenseAct's 2 s, or longer where a 2 s trapezoid at ``a``
+    would peak above ``speed_limit``: then the trapezoid that cruises at exactly the limit."""
+    dist = float(np.abs(np.asarray(q_to) - np.asarray(q_from)).max())
+    if dist <= speed_limit * speed_limit / a:  # a triangle never reaches the limit
+        return RESET_MOVE_T
+    return max(RESET_MOVE_T, dist / speed_limit + speed_limit / a)
+
+
 PSTOP_UNLOCK_AFTER = 2.0
 MAX_PSTOPS = 10
 PSTOP_WINDOW = 600.0
@@ -107,6 +122,7 @@ class UR5Reacher2D(gym.Env):
         self._tick_clock = RealtimeClock(TICK) if clock == "realtime" else None
         self.episode_steps = int(episode_steps)
         self.speed_max = float(setup.speed_max)
+        self.reset_speed = float(setup.reset_speed_limit)
         self.guard = SafetyGuard(setup, JOINTS, DT, SPEEDJ_ACCEL, lookahead=lookahead)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         vel_bound = math.pi / self.speed_max  # the arm's joint speed limit, normalised
@@ -143,8 +159,10 @@ class UR5Reacher2D(gym.Env):
         self.arm.stopj(RESET_STOP_ACCEL)
         ticks = self._wait_ticks(int(RESET_STOP_WAIT / TICK))
         q = self.setup.q_ref
-        self.arm.movej(q, a=SPEEDJ_ACCEL, v=1.05, t=RESET_MOVE_T)
-        ticks += self._wait_ticks(int(RESET_MOVE_WAIT / TICK))
+        t_move = reset_move_time(self.arm.state().q_target, q, SPEEDJ_ACCEL, self.reset_speed)
+        self.arm.movej(q, a=SPEEDJ_ACCEL, v=1.05, t=t_move)
+        wait = RESET_MOVE_WAIT if t_move == RESET_MOVE_T else 1.5 * t_move
+        ticks += self._wait_ticks(int(round(wait / TICK, 6)))
         self.last_reset_ticks = ticks
         _, xyz = sample_target(self.np_random, self.setup)
         self._target = xyz[EE_AXES].copy()
