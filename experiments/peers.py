@@ -80,7 +80,9 @@ def run_peer(algo: str, env_name: str, steps: int, seed: int, out: Path, log_eve
                     self.success.append(float(info["is_success"]))
                 self.ep_ret = 0.0
                 self.episodes += 1
-            if self.num_timesteps % log_every == 0:
+            # and at the last transition, as `ppor train` logs its last partial batch, so
+            # the report has a row at --steps
+            if self.num_timesteps % log_every == 0 or self.num_timesteps == steps:
                 self.rows += 1
                 self.writer.writerow(
                     {

@@ -9,6 +9,7 @@ import sys
 
 import pytest
 
+from ppor.experiments.peers import run_peer
 from ppor.experiments.runner import read_progress
 
 pytest.importorskip("stable_baselines3")
@@ -33,6 +34,12 @@ def test_sb3_variants_run_a_tiny_experiment_end_to_end(tmp_path) -> None:
     table = json.loads((tmp_path / "exp" / "results.json").read_text())
     assert set(table["variants"]) == {"sb3-ppo", "sb3-sac"}
     assert (tmp_path / "exp" / "curves.png").stat().st_size > 0
+
+
+def test_a_peer_logs_its_last_transition_too(tmp_path) -> None:
+    """500 steps logged every 400: rows at 400 and 500, so a report at --steps has a value."""
+    run_peer("sac", "ur5-sim", 500, 0, tmp_path / "sac", 400)
+    assert [r["steps"] for r in read_progress(tmp_path / "sac")] == [400, 500]
 
 
 def test_sb3_variants_are_refused_in_one_line_without_the_extra(tmp_path) -> None:
