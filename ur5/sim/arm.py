@@ -202,6 +202,7 @@ class SimulatedArm:
         self._v_ref = np.zeros(6)  # the speed the arm has on the reference now
         self._v_next = np.zeros(6)
         self._acc = np.zeros(6)
+        self._term = np.zeros(6)  # scratch
         self._h_damping = TIMESTEP * (np.array(SERVO_KV) + self.model.dof_damping)
         self._quat = np.zeros(4)
         q_start = UR5_DEFAULT.q_ref if q0 is None else _as_vec6(q0, "q0")
@@ -348,11 +349,13 @@ class SimulatedArm:
             self._ticks += 1
             return
         q_sub[SUBSTEPS] = self._q_t
+        term = self._term
         for k, (h00, h10, h01, h11) in enumerate(_HERMITE, start=1):
-            np.multiply(q_sub[0], h00, out=q_sub[k])
-            q_sub[k] += h10 * self._qd_prev
-            q_sub[k] += h01 * self._q_t
-            q_sub[k] += h11 * self._qd_t
+            qk = q_sub[k]
+            np.multiply(q_sub[0], h00, out=qk)
+            for weight, vec in ((h10, self._qd_prev), (h01, self._q_t), (h11, self._qd_t)):
+                np.multiply(vec, weight, out=term)
+                qk += term
         model, ctrl, ff = self.model, d.ctrl, d.qfrc_applied
         v_ref, v_next, acc = self._v_ref, self._v_next, self._acc
         for k in range(SUBSTEPS):
@@ -364,11 +367,12 @@ class SimulatedArm:
             np.subtract(v_next, v_ref, out=acc)
             acc *= 1.0 / TIMESTEP
             mujoco.mj_step1(model, d)  # M, bias and passive forces at the arm's state
-            # the torque that makes the integrator's implicit step land on v_next:
-            # (M + h D) acc + bias - passive, D the joint and servo damping it treats implicitly
+            # the torque with which the implicit step lands on v_next: (M + h D) acc + bias
+            # - passive, D being the joint and servo damping that the integrator treats
+            # implicitly (implicitfast)
             mujoco.mj_mulM(model, d, ff, acc)
-            np.multiply(acc, self._h_damping, out=v_ref)
-            ff += v_ref
+            np.multiply(acc, self._h_damping, out=term)
+            ff += term
             ff += d.qfrc_bias
             ff -= d.qfrc_passive
             np.clip(ff, self._torque_low, self._torque_high, out=ff)
