@@ -53,7 +53,10 @@ RESET_STOP_ACCEL = 2.0
 HALT_TICKS = 25
 RESET_STOP_WAIT = 0.5
 RESET_MOVE_T = 2.0
-RESET_MOVE_WAIT = max(1.5 * RESET_MOVE_T, 2.0)
+
+PSTOP_UNLOCK_AFTER = 2.0
+MAX_PSTOPS = 10
+PSTOP_WINDOW = 600.0
 
 
 def reset_move_time(q_from: np.ndarray, q_to: np.ndarray, a: float, speed_limit: float) -> float:
@@ -65,9 +68,9 @@ def reset_move_time(q_from: np.ndarray, q_to: np.ndarray, a: float, speed_limit:
     return max(RESET_MOVE_T, dist / speed_limit + speed_limit / a)
 
 
-PSTOP_UNLOCK_AFTER = 2.0
-MAX_PSTOPS = 10
-PSTOP_WINDOW = 600.0
+def reset_move_wait(t_move: float) -> float:
+    """SenseAct's wait after the reset movej: max(1.5 t, 2) s."""
+    return max(1.5 * t_move, 2.0)
 
 
 def precision_reward(distance: float, dt: float = DT) -> float:
@@ -161,8 +164,7 @@ class UR5Reacher2D(gym.Env):
         q = self.setup.q_ref
         t_move = reset_move_time(self.arm.state().q_target, q, SPEEDJ_ACCEL, self.reset_speed)
         self.arm.movej(q, a=SPEEDJ_ACCEL, v=1.05, t=t_move)
-        wait = RESET_MOVE_WAIT if t_move == RESET_MOVE_T else 1.5 * t_move
-        ticks += self._wait_ticks(int(round(wait / TICK, 6)))
+        ticks += self._wait_ticks(int(round(reset_move_wait(t_move) / TICK, 6)))
         self.last_reset_ticks = ticks
         _, xyz = sample_target(self.np_random, self.setup)
         self._target = xyz[EE_AXES].copy()
