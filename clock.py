@@ -58,6 +58,10 @@ class _CycleRecorder:
         self._n = 0
         self.overruns = 0
         self._last_wake: int | None = None
+        # the latest cycle's work between wake-ups and how late its wake-up came after its
+        # deadline (ns), read by the loop when that cycle overran
+        self.last_busy_ns = 0
+        self.last_late_ns = 0
         # (deadline, lateness) of the latest overruns, for stall attribution (bench.stalls)
         self._overrun_log = np.zeros((256, 2), dtype=np.int64)
 
@@ -74,6 +78,7 @@ class _CycleRecorder:
         ]
 
     def _record(self, wake: int, busy: int) -> None:
+        self.last_busy_ns = busy
         if self._last_wake is not None:
             i = self._n % len(self._periods)
             self._periods[i] = wake - self._last_wake
@@ -175,6 +180,7 @@ class RealtimeClock(_CycleRecorder):
                 pass
         wake = time.perf_counter_ns()
         self._record(wake, busy)
+        self.last_late_ns = wake - self._deadline
         self._deadline = deadline + self._dt_ns
 
 

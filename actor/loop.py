@@ -47,6 +47,12 @@ __all__ = [
 log = logging.getLogger("ppor.actor.loop")
 
 _NS = 1_000_000_000
+# Where an overrun cycle's period went, ns, from the previous cycle's end: the rest of that
+# cycle (row write, bookkeeping), then this one's weights swap and hold checks, the policy's
+# act, the env's step (with its own pacing, for an env that paces itself) and the loop's
+# clock wait; then the pacing clock's own account of the cycle: its busy time (work between
+# its wake-ups) and how late it woke after its deadline (-1: a clock that does not say).
+OVERRUN_PHASES = ("tail", "swap", "act", "env", "wait", "clock_busy", "clock_late")
 
 
 class Pacer(Protocol):
@@ -81,6 +87,15 @@ class EnvPaced:
 
     def wait_next(self) -> None:
         return None
+
+    @property
+    def last_busy_ns(self) -> int:
+        """The env clock's account of the latest cycle (-1 without one)."""
+        return getattr(self.env_clock, "last_busy_ns", -1)
+
+    @property
+    def last_late_ns(self) -> int:
+        return getattr(self.env_clock, "last_late_ns", -1)
 
 
 @dataclass(frozen=True)
@@ -214,8 +229,10 @@ class ActorLoop:
         self.actions_non_finite = 0  # env steps taken with the safe action (not in `steps`)
         self.swaps = 0
         self.overruns = 0
-        # (start, period) ns of the latest overrun cycles, for stall attribution
-        self._overrun_log = np.zeros((256, 2), dtype=np.int64)
+        # the latest overrun cycles, for stall attribution: (start, period) ns, then where the
+        # period went (OVERRUN_PHASES), so that an own overrun names its phase
+        self._overrun_log = np.zeros((256, 2 + len(OVERRUN_PHASES)), dtype=np.int64)
+        self._cycle_ns = 0  # when the cycle being run began (perf_counter_ns)
         self.returns: collections.deque[float] = collections.deque(maxlen=100)
         self.successes: collections.deque[float] = collections.deque(maxlen=100)
         self.return_last = float("nan")
@@ -301,6 +318,7 @@ class ActorLoop:
 
     def cycle(self) -> None:
         """One control cycle, or one short hold."""
+        self._cycle_ns = time.perf_counter_ns()
         got = self.slot.take()
         if got is not None:
             self._adopt(got)
@@ -429,10 +447,11 @@ class ActorLoop:
                 self.arrivals += 1
                 self._arrival_pending = None
         if not (np.isfinite(action, out=self._finite).all() and math.isfinite(logp)):
-            self._step_non_finite(t_act - t0)
+            self._step_non_finite(t0, t_act)
             return
         np.clip(action, self._low, self._high, out=self._clipped)
         nxt, reward, terminated, truncated, info = self.env.step(self._clipped)
+        t_env = time.perf_counter_ns()
         self.clock.wait_next()
         wake = time.perf_counter_ns()
         self.steps += 1
@@ -447,13 +466,13 @@ class ActorLoop:
         )
         self.rollouts.write(obs, nxt, action, reward, terminated, truncated, logp,
                             policy.version, self._episode_id, end)  # fmt: skip
-        self._record_cycle(wake, t_act - t0)
+        self._record_cycle(wake, t0, t_act, t_env)
         if done:
             self._end_episode(info)
         else:
             self._obs = np.array(nxt, dtype=np.float32)
 
-    def _step_non_finite(self, act_ns: int) -> None:
+    def _step_non_finite(self, t0: int, t_act: int) -> None:
         """A NaN or inf from the policy (action or log-prob) never reaches the env: np.clip
         would pass a NaN on. The env gets the safe action instead (zero, into the action box:
         zero velocity holds the arm), so the arm is still commanded this cycle. No row is
@@ -471,9 +490,10 @@ class ActorLoop:
                 self._safe.tolist(),
             )
         nxt, reward, terminated, truncated, info = self.env.step(self._safe.copy())
+        t_env = time.perf_counter_ns()
         self.clock.wait_next()
         self._ep_ret += float(reward)
-        self._record_cycle(time.perf_counter_ns(), act_ns)
+        self._record_cycle(time.perf_counter_ns(), t0, t_act, t_env)
         if terminated or truncated:
             self.finish_chunk()  # the episode's last row is already written
             self._end_episode(info)
@@ -489,22 +509,43 @@ class ActorLoop:
             self.successes.append(float(succ))
         self._obs = None
 
-    def _record_cycle(self, wake: int, act_ns: int) -> None:
+    def _record_cycle(self, wake: int, t0: int, t_act: int, t_env: int) -> None:
+        """`t0`/`t_act`: around the policy's act; `t_env`: the env's step returned."""
         last, self._last_wake = self._last_wake, wake
         if last is None:
             return
         period = wake - last
         self.period_hist.add(period)
-        self.act_hist.add(act_ns)
+        self.act_hist.add(t_act - t0)
         self.cycles += 1
         if self._dt_ns:
             self.jitter_hist.add(abs(period - self._dt_ns))
             if period > self._overrun_ns:
-                self._overrun_log[self.overruns % len(self._overrun_log)] = (last, period)
-                self.overruns += 1
+                self._log_overrun(last, period, t0, t_act, t_env, wake)
+
+    def _log_overrun(
+        self, last: int, period: int, t0: int, t_act: int, t_env: int, wake: int
+    ) -> None:
+        """Where an overrun cycle's period went (rare: the only work is here, not per cycle).
+        A cycle that began with a reset or a hold was re-anchored, so its start is `last`."""
+        start = max(self._cycle_ns, last)
+        clock = self.clock
+        self._overrun_log[self.overruns % len(self._overrun_log)] = (
+            last, period, start - last, t0 - start, t_act - t0, t_env - t_act, wake - t_env,
+            getattr(clock, "last_busy_ns", -1), getattr(clock, "last_late_ns", -1),
+        )  # fmt: skip
+        self.overruns += 1
 
     def overrun_events(self) -> list[tuple[int, int]]:
         """The latest overrun cycles as (start ns, period ns), oldest first."""
+        return [(e[0], e[1]) for e in self._overrun_rows()]
+
+    def overrun_phases(self) -> list[dict[str, int]]:
+        """Where each of the latest overrun cycles' period went, ns (OVERRUN_PHASES), oldest
+        first: the same cycles as `overrun_events`."""
+        return [dict(zip(OVERRUN_PHASES, e[2:], strict=True)) for e in self._overrun_rows()]
+
+    def _overrun_rows(self) -> list[tuple[int, ...]]:
         n, cap = self.overruns, len(self._overrun_log)
         return [
             tuple(int(x) for x in self._overrun_log[i % cap]) for i in range(max(0, n - cap), n)

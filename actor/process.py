@@ -293,6 +293,7 @@ class ActorProcess:
         doc = {"actor_id": self.actor_id, "options": opts, "stats": self.values()}
         if self.loop is not None:  # for stall attribution by `ppor bench service`
             doc["overrun_events_ns"] = self.loop.overrun_events()
+            doc["overrun_phases_ns"] = self.loop.overrun_phases()
         if self.gc is not None:
             doc["gc_pause_events_ns"] = self.gc.events()
         path = self.opts.run_dir / f"actor-{self.actor_id}.json"

@@ -90,6 +90,7 @@ def command(
     final = folder / "actor-a0.json"
     doc = json.loads(final.read_text()) if final.exists() else {}
     events = [tuple(e) for e in doc.get("overrun_events_ns", [])]
+    phases = doc.get("overrun_phases_ns", [])
     gc_pauses = [tuple(e) for e in doc.get("gc_pause_events_ns", [])]
     a = latest.get("actor", {})
     lrn = latest.get("learner", {})
@@ -106,6 +107,7 @@ def command(
         "jitter_max_ms": a.get("jitter_max_ms"),
         "overruns": a.get("overruns"),
         **attribution_report("overruns", events, probe, gc_pauses=gc_pauses),
+        "overruns_own_phases_ms": own_phases(events, phases, probe),
         "gc_collections": a.get("gc_collections"),
         "gc_pause_max_ms": a.get("gc_pause_max_ms"),
         "gc_pauses_over_1ms": a.get("gc_pauses_over_1ms"),
@@ -151,6 +153,19 @@ def command(
         payload["extrapolated_150k_wall_h"] = 150_000 * per / 3600
     rows = [(k, str(v)) for k, v in payload.items() if k not in ("bench",) and "events" not in k]
     report("service", rows, payload, json_out)
+
+
+def own_phases(events: list[tuple[int, int]], phases: list[dict], probe: StallProbe) -> list[dict]:
+    """Where each own overrun's period went (`actor.loop.OVERRUN_PHASES`), in ms: the phase
+    that took the extra milliseconds is where to look."""
+    if len(phases) != len(events):  # an actor from before the phases were logged
+        return []
+    own = set(probe.explain(events)[0])
+    return [
+        {k: round(v / 1e6, 3) if v >= 0 else None for k, v in ph.items()}
+        for ev, ph in zip(events, phases, strict=True)
+        if ev in own
+    ]
 
 
 def weights_lag(latest: dict[str, dict]) -> int | None:

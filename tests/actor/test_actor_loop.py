@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from ppor.actor.feeder import WeightsFeeder
-from ppor.actor.loop import ActorLoop, LoopConfig, PolicyHandle, PolicySlot
-from ppor.clock import FastClock
+from ppor.actor.loop import OVERRUN_PHASES, ActorLoop, LoopConfig, PolicyHandle, PolicySlot
+from ppor.clock import FastClock, RealtimeClock
 from ppor.envs.registry import make_env
 from ppor.policy.networks import Agent
 from ppor.policy.weights import agent_to_weights
@@ -328,3 +328,28 @@ def test_recycled_agents_never_change_under_the_loop(ur5: gym.Env) -> None:
         stop.set()
         feeder.close()
         hub.close()
+
+
+def test_an_overrun_names_the_phase_its_time_went_to(ur5: gym.Env) -> None:
+    """A late cycle is logged with where its period went, so an own overrun points at its
+    cause: here an env step that stalled 60 ms in a 20 ms loop."""
+    stall = 5
+
+    def on_step(n: int) -> None:
+        if n == stall:
+            time.sleep(0.06)
+
+    env = Recording(ur5, on_step)
+    slot, out = PolicySlot(), ListOutbox()
+    slot.offer(PolicyHandle(agent_for(ur5, 61), 0, 0))
+    loop = ActorLoop(env, RealtimeClock(0.02), slot, out, config=LoopConfig(dt=0.02, seed=9))
+    loop.run(10)
+    events, phases = loop.overrun_events(), loop.overrun_phases()
+    assert len(events) == len(phases) == loop.overruns >= 1
+    (start, period), ph = max(zip(events, phases, strict=True), key=lambda e: e[0][1])
+    assert set(ph) == set(OVERRUN_PHASES)
+    parts = ("tail", "swap", "act", "env", "wait")
+    assert sum(ph[k] for k in parts) == period  # the period, split without a gap
+    assert ph["env"] >= 60_000_000 and max(ph[k] for k in parts) == ph["env"]
+    assert ph["clock_busy"] >= 60_000_000  # the loop's clock saw the work run long...
+    assert ph["clock_late"] >= 30_000_000  # ...and woke that late after its deadline
