@@ -19,8 +19,15 @@ from pathlib import Path
 import numpy as np
 import typer
 
+from ppor.actor.options import ActorOptions
 from ppor.bench.common import other_cpu, report, training_load
-from ppor.bench.stalls import StallProbe, attribution_report, probe_floor, probe_summary
+from ppor.bench.stalls import (
+    StallProbe,
+    attribute,
+    attribution_report,
+    probe_floor,
+    probe_summary,
+)
 from ppor.errors import PporError
 from ppor.protocol import keys
 from ppor.protocol.messages import Receiver, Stats
@@ -33,6 +40,16 @@ def command(
     variant: str = typer.Option("replay", help="learner variant: ppo, replay or sac"),
     load: bool = typer.Option(False, help="also run a real `ppor train` on the other core"),
     floor_s: float = typer.Option(10.0, min=0.0, help="first run the stall probe alone this long"),
+    isolate: bool = typer.Option(
+        True,
+        help="keep every other process (hub, learner, replay, the actor's bus) off the "
+        "actor's core",
+    ),
+    core_probe: bool = typer.Option(
+        True,
+        help="a second stall probe on the actor's core, above the loop's priority: an "
+        "overrun it shares is the core's, not the loop's",
+    ),
     out: Path | None = typer.Option(None, help="run folder (default: a temporary one)"),
     json_out: bool = typer.Option(False, "--json", help="one JSON line"),
 ) -> None:
@@ -42,9 +59,11 @@ def command(
 
     variant, _, cfg = build_train_config("ur5-sim", variant, None, None)
     folder = out or Path(tempfile.mkdtemp(prefix="ppor-bench-service-"))
+    mine, other = other_cpu()
     plan = ServicePlan(
         env="ur5-sim", variant=variant, steps=10**9, clock=clock, out=folder,
         port=free_port(), extra_actor=["--max-steps", str(cycles)],
+        loop_cpu=mine if isolate else None,
     )  # fmt: skip
     latest: dict[str, dict] = {}
     lags: list[int] = []  # the learner's newest weights version minus the actor's, sampled
@@ -56,17 +75,19 @@ def command(
             latest[got.msg.role] = {**got.msg.values, "weights_version": got.msg.weights_version}
 
     floor = probe_floor(floor_s) if floor_s > 0 else {}
-    mine, other = other_cpu()
     t0 = time.monotonic()
     with (
         training_load(other) if load else contextlib.nullcontext(),
         StallProbe(priority=10, cpu=other, watch_cpu=mine) as probe,
+        StallProbe(priority=RT_PRIORITY + 1, cpu=mine)
+        if core_probe and mine is not None
+        else contextlib.nullcontext() as on_core,
     ):
         svc = Service(plan, cfg.batch_size)
         sub = svc.hub.subscribe(keys.stats(plan.run), on_stats)
         try:
             actor = svc.procs["actor"]
-            if mine is not None:  # before it starts its threads, which inherit the core
+            if mine is not None and not isolate:  # soon, before it starts many threads
                 with contextlib.suppress(OSError):
                     os.sched_setaffinity(actor.pid, {mine})
             limit = cycles * 0.04 * 3 + 600 if clock == "realtime" else 1800
@@ -106,8 +127,10 @@ def command(
         "jitter_p99_ms": a.get("jitter_p99_ms"),
         "jitter_max_ms": a.get("jitter_max_ms"),
         "overruns": a.get("overruns"),
-        **attribution_report("overruns", events, probe, gc_pauses=gc_pauses),
-        "overruns_own_phases_ms": own_phases(events, phases, probe),
+        **attribution_report("overruns", events, probe, gc_pauses=gc_pauses, core_probe=on_core),
+        "overruns_own_phases_ms": own_phases(events, phases, probe, on_core),
+        "isolated_loop_core": plan.loop_cpu,
+        "core_probe_stalls": len(on_core.stalls) if on_core is not None else None,
         "gc_collections": a.get("gc_collections"),
         "gc_pause_max_ms": a.get("gc_pause_max_ms"),
         "gc_pauses_over_1ms": a.get("gc_pauses_over_1ms"),
@@ -155,12 +178,23 @@ def command(
     report("service", rows, payload, json_out)
 
 
-def own_phases(events: list[tuple[int, int]], phases: list[dict], probe: StallProbe) -> list[dict]:
+RT_PRIORITY = ActorOptions.rt_priority  # the actor's loop, as the service starts it
+
+
+def own_phases(
+    events: list[tuple[int, int]],
+    phases: list[dict],
+    probe: StallProbe,
+    core_probe: StallProbe | None = None,
+) -> list[dict]:
     """Where each own overrun's period went (`actor.loop.OVERRUN_PHASES`), in ms: the phase
     that took the extra milliseconds is where to look."""
     if len(phases) != len(events):  # an actor from before the phases were logged
         return []
-    own = set(probe.explain(events)[0])
+    own = probe.explain(events)[0]
+    if core_probe is not None:
+        own = attribute(own, core_probe.stalls)[0]
+    own = set(own)
     return [
         {k: round(v / 1e6, 3) if v >= 0 else None for k, v in ph.items()}
         for ev, ph in zip(events, phases, strict=True)

@@ -131,8 +131,9 @@ class StallProbe:
     """A probe process for the duration of a ``with`` block; ``stalls`` afterwards."""
 
     priority: int = 10
-    cpu: int | None = None  # pin the probe here: never the loop's own core, which would
-    # make the loop's own busy stretches look like the machine's
+    cpu: int | None = None  # pin the probe here: not the loop's own core at the loop's
+    # priority, which would make the loop's busy stretches look like the machine's (above
+    # it, the loop cannot delay the probe: a ``core_probe``)
     watch_cpu: int | None = None  # the loop's core, whose steal counter the probe follows
     period_s: float = 0.001
     threshold_s: float = 0.003
@@ -201,16 +202,32 @@ def attribution_report(
     probe: StallProbe,
     origin_ns: int | None = None,
     gc_pauses: list[Event] | None = None,
+    core_probe: StallProbe | None = None,
 ) -> dict:
     """The JSON fields of one kind of event: totals, own/host split, and every host
     stall with the probe's evidence (times in ms from ``origin_ns``). With the process's
-    ``gc_pauses``, also how many own events a collection explains (still ours)."""
+    ``gc_pauses``, also how many own events a collection explains (still ours).
+
+    With ``core_probe``, a probe on the loop's own core at a priority above the loop's, an
+    event the other core's probe missed but that one shared is ``core``: every task on the
+    loop's core woke late together, which the loop's code cannot do to a task that outranks
+    it (the host took that one core, or the kernel ran code there that does not yield)."""
     own, host = probe.explain(events)
     t0 = probe.started_ns if origin_ns is None else origin_ns
+    core_fields: dict = {}
+    if core_probe is not None:
+        own, core = attribute(own, core_probe.stalls)
+        core_fields = {
+            f"{name}_core": len(core),
+            f"{name}_core_evidence_ms": [
+                {"loop": _ms_event(e, t0), "core_probe": _ms_event(p, t0)} for e, p in core
+            ],
+        }
     gc_fields = {}
     if gc_pauses is not None:
         gc_fields = {f"{name}_own_in_gc": len(attribute(own, gc_pauses, window_ns=0)[1])}
     return {
+        **core_fields,
         **gc_fields,
         f"{name}_own": len(own),
         f"{name}_host": len(host),

@@ -23,6 +23,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -50,6 +51,10 @@ class ServicePlan:
     actor_connect: str | None = None  # where the actors reach the hub (default: endpoint)
     extra_learner: list[str] = field(default_factory=list)
     extra_actor: list[str] = field(default_factory=list)
+    # The core the actors' loops keep to, and every other process of the run (the hub, the
+    # learner, the replay server, each actor's bus) keeps off: a core of their own for the
+    # real-time loops (None: the scheduler places everything).
+    loop_cpu: int | None = None
 
     def __post_init__(self) -> None:
         # The run id is stored in the folder (run.json), so a moved or copied folder keeps
@@ -92,6 +97,32 @@ def _die_with_parent() -> None:
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+
+
+def loop_core_split(loop_cpu: int | None) -> tuple[set[int] | None, set[int] | None]:
+    """(the actors' cores, everyone else's) for ``ServicePlan.loop_cpu``; (None, None) where
+    there is no second core to keep the rest on, or no affinity on this platform."""
+    if loop_cpu is None or not hasattr(os, "sched_getaffinity"):
+        return None, None
+    cpus = os.sched_getaffinity(0) | {loop_cpu}
+    if loop_cpu not in range(os.cpu_count() or 1):
+        raise PporError(f"loop core {loop_cpu} is not a core of this machine")
+    rest = cpus - {loop_cpu}
+    return ({loop_cpu}, rest) if rest else (None, None)
+
+
+def _child_setup(cpus: set[int] | None) -> Callable[[], None] | None:
+    """What a child runs between fork and exec: the parent-death signal, and its cores (set
+    before it starts a thread, so that every thread it makes keeps to them)."""
+    if not sys.platform.startswith("linux"):
+        return None
+
+    def setup() -> None:
+        _die_with_parent()
+        if cpus is not None:
+            os.sched_setaffinity(0, cpus)
+
+    return setup
 
 
 def _cmd(*args: str) -> list[str]:
@@ -138,6 +169,11 @@ class Service:
         self.commands = child_commands(plan, batch_size)  # refuses a bad --lockstep first
         claim_run_folder(plan.out, plan.run)
         (plan.out / "logs").mkdir(exist_ok=True)
+        self.actor_cpus, self.other_cpus = loop_core_split(plan.loop_cpu)
+        self._own_cpus: set[int] | None = None
+        if self.other_cpus is not None:  # the hub's threads, made from here on, keep off too
+            self._own_cpus = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, self.other_cpus)
         try:
             # A router, so the children (clients) reach one another through it and any of
             # them, or an actor from elsewhere, can (re)start at any time.
@@ -159,6 +195,7 @@ class Service:
         """(Re)start one process by name; a learner with a checkpoint resumes from it."""
         cmd = child_commands(self.plan, self.batch_size)[role]
         env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+        cpus = self.actor_cpus if role in self.actor_names else self.other_cpus
         with open(self.plan.out / "logs" / f"{role}.out", "ab") as log:
             self.procs[role] = subprocess.Popen(
                 cmd,
@@ -167,7 +204,7 @@ class Service:
                 stdin=subprocess.DEVNULL,
                 env=env,
                 start_new_session=True,
-                preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+                preexec_fn=_child_setup(cpus),
             )
         return self.procs[role]
 
@@ -219,6 +256,8 @@ class Service:
         codes["learner"] = self.stop_role("learner", 15.0)
         codes["replay"] = self.stop_role("replay", 15.0)
         self.hub.close()
+        if self._own_cpus is not None:  # this thread's cores as they were
+            os.sched_setaffinity(0, self._own_cpus)
         return codes
 
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
 
+import pytest
 from service_support import SMALL, StatsWatch, learner_rows, plan
 
 from ppor.learner.checkpoint import load_checkpoint
@@ -122,3 +124,38 @@ def test_ppor_run_exits_nonzero_and_shows_the_failing_childs_error(tmp_path) -> 
     assert "learner exited with code 2" in text
     assert "cannot read checkpoint" in text and "Traceback" not in done.stderr
     assert json.loads((out / "run.json").read_text()) == {"run": "run"}
+
+
+def _cores(pid: int) -> set[frozenset[int]]:
+    """The distinct core sets of every thread of process `pid`."""
+    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    return {frozenset(os.sched_getaffinity(t)) for t in tids}
+
+
+@pytest.mark.skipif(
+    not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2,
+    reason="needs two cores to keep apart",
+)
+def test_the_loop_core_holds_the_actor_alone(tmp_path) -> None:
+    """With a loop core, every thread of the actor keeps to it, and every thread of every
+    other process of the run (learner, replay server, the actor's bus, the hub's) keeps off
+    it, from its first thread on: nothing else's kernel work delays the loop's wake-ups."""
+    own = os.sched_getaffinity(0)
+    loop = max(own)
+    rest = frozenset(own - {loop})
+    p = plan(tmp_path, clock="realtime", steps=10**6, batch_size=100, extra_learner=SMALL,
+             loop_cpu=loop)  # fmt: skip
+    svc = Service(p, 100)
+    watch = StatsWatch(svc)
+    try:
+        watch.wait(lambda: watch.get("actor", "steps", 0) > 0, 90, "the actor acting")
+        bus = int(watch.get("actor", "bus_pid"))
+        assert _cores(svc.procs["actor"].pid) == {frozenset({loop})}
+        for pid in (svc.procs["learner"].pid, svc.procs["replay"].pid, bus):
+            assert _cores(pid) == {rest}
+        assert frozenset(os.sched_getaffinity(0)) == rest  # the hub's threads start here
+    finally:
+        watch.close()
+        codes = svc.stop_all()
+    assert codes == {"actor": 0, "learner": 0, "replay": 0}
+    assert os.sched_getaffinity(0) == own
