@@ -3,8 +3,11 @@
 It measures what the asynchronous design promises: the actor's cycle keeps its period while
 the learner and the replay server work on the same two cores, new weights are acted on
 within a cycle, and the actor never idles because of learning. Each overrun of the actor is
-attributed to the host or to us by a stall probe on the other core (``bench.stalls``);
-``--load`` adds a real ``ppor train`` run there.
+attributed to the host or to us by a stall probe on the other core (``bench.stalls``), and
+to the loop's core alone by a second probe on that core, above the loop's priority; the
+actor's core holds only the actor (``--isolate``, as ``ppor run`` places one realtime
+actor). Each own overrun comes with where its period went (``actor.loop.OVERRUN_PHASES``).
+``--load`` adds a real ``ppor train`` run on the other core.
 """
 
 from __future__ import annotations
@@ -79,7 +82,7 @@ def command(
     with (
         training_load(other) if load else contextlib.nullcontext(),
         StallProbe(priority=10, cpu=other, watch_cpu=mine) as probe,
-        StallProbe(priority=RT_PRIORITY + 1, cpu=mine)
+        StallProbe(priority=RT_PRIORITY + 1, cpu=mine, threshold_s=CORE_PROBE_THRESHOLD_S)
         if core_probe and mine is not None
         else contextlib.nullcontext() as on_core,
     ):
@@ -179,6 +182,10 @@ def command(
 
 
 RT_PRIORITY = ActorOptions.rt_priority  # the actor's loop, as the service starts it
+# The loop-core probe wakes every 1 ms, so a stall of s ms shows as s-1 to s ms late. An
+# overrun is 4 ms late; 2 ms catches every core stall that can make one, at the price of
+# more chance meetings (reported as overruns_core_by_chance_expected).
+CORE_PROBE_THRESHOLD_S = 0.002
 
 
 def own_phases(

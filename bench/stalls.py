@@ -7,6 +7,14 @@ none of our code, so when the loop under test is late at the same moment (within
 as the probe, the machine stopped both (the hypervisor descheduling the VM, the kernel):
 that stall is the ``host``'s. A stall the probe did not see is ``own``: ours to remove.
 
+A host can also stop one core alone: on this 2-core VM, with nothing of ours running, each
+core's probe sees a 3-11 ms stall the other's does not about every 5 s
+(``docs/results/realtime.md``, section 4). A second probe on the loop's own core, one priority
+above the loop (``core_probe``), tells those apart: the loop cannot delay a task that
+outranks it, so a loop stall that probe shared is the ``core``'s (the host took that core,
+or kernel code ran there without yielding; ``ServicePlan.loop_cpu`` keeps our other
+processes off the core, so it is none of theirs). Only what neither probe saw is ``own``.
+
 Times are CLOCK_MONOTONIC nanoseconds (``time.perf_counter_ns`` on Linux), which every
 process on the machine shares. An event is ``(start_ns, duration_ns)``: for a late cycle,
 from when it should have started to when it did.
@@ -216,9 +224,11 @@ def attribution_report(
     t0 = probe.started_ns if origin_ns is None else origin_ns
     core_fields: dict = {}
     if core_probe is not None:
+        chance = chance_coincidences(own, core_probe)
         own, core = attribute(own, core_probe.stalls)
         core_fields = {
             f"{name}_core": len(core),
+            f"{name}_core_by_chance_expected": round(chance, 3),
             f"{name}_core_evidence_ms": [
                 {"loop": _ms_event(e, t0), "core_probe": _ms_event(p, t0)} for e, p in core
             ],
@@ -237,6 +247,19 @@ def attribution_report(
             {"loop": _ms_event(e, t0), kind: _ms_event(p, t0)} for e, kind, p in host
         ],
     }
+
+
+def chance_coincidences(
+    events: list[Event], probe: StallProbe, window_ns: int = WINDOW_NS
+) -> float:
+    """How many of ``events`` would meet one of the probe's stalls by chance: each event's
+    widened span times the probe's stall rate (stalls spread evenly over its run)."""
+    span = getattr(probe, "stopped_ns", 0) - getattr(probe, "started_ns", 0)
+    if span <= 0 or not probe.stalls:
+        return 0.0
+    rate = len(probe.stalls) / span
+    mean = sum(d for _, d in probe.stalls) / len(probe.stalls)
+    return sum((d + mean + 2 * window_ns) * rate for _, d in events)
 
 
 def probe_summary(probe: StallProbe, over_ms: float = 20.0) -> dict:

@@ -195,17 +195,23 @@ def run(
         1, min=1, help="simulated actors a0..a{N-1}, seeds seed..seed+N-1 (lockstep: B/N each)"
     ),
     status: bool = typer.Option(True, "--status/--no-status", help="live status console"),
+    loop_core: str = typer.Option(
+        "auto",
+        help="the core the actors' loops keep to and everything else keeps off: auto "
+        "(the last one, for one realtime actor), off, or a core number",
+    ),
 ) -> None:
     """The main job: replay server, learner and N actors as processes, with the live status."""
     from ppor.learner.commands import build_train_config
-    from ppor.service.run import ServicePlan, run_service
+    from ppor.service.run import ServicePlan, resolve_loop_core, run_service
 
     if clock not in ("realtime", "fast"):
         raise PporError(f"unknown clock {clock!r} (choose realtime or fast)")
     variant, _, cfg = build_train_config(env, variant, preset, None)
     if variant == "sac" and lockstep:
         raise PporError("--lockstep waits for each PPO iteration's weights; SAC has none")
-    plan = ServicePlan(env, variant, preset, steps, seed, clock, out, lockstep, port, actors=actors)
+    plan = ServicePlan(env, variant, preset, steps, seed, clock, out, lockstep, port, actors=actors,
+                       loop_cpu=resolve_loop_core(loop_core, clock, actors))  # fmt: skip
     if lockstep:
         plan.lockstep_batch(cfg.batch_size)  # refused here, before anything starts
     raise typer.Exit(run_service(plan, cfg.batch_size, show_status=status))

@@ -99,15 +99,35 @@ def _die_with_parent() -> None:
         pass
 
 
+def resolve_loop_core(spec: str, clock: str, actors: int = 1) -> int | None:
+    """``--loop-core``: ``auto`` (the last core, for one realtime actor on a machine with
+    two or more), ``off``, or a core number. ``auto`` leaves the rest to the scheduler: a
+    fast clock's loops are busy loops, which one core would only slow down, and several
+    realtime loops on one core spin (the last 2 ms before each deadline) in each other's way."""
+    if spec == "off":
+        return None
+    if spec == "auto":
+        if clock != "realtime" or actors != 1 or not hasattr(os, "sched_getaffinity"):
+            return None
+        cpus = sorted(os.sched_getaffinity(0))
+        return cpus[-1] if len(cpus) >= 2 else None
+    try:
+        core = int(spec)
+    except ValueError:
+        raise PporError(f"--loop-core {spec!r}: auto, off, or a core number") from None
+    if core not in range(os.cpu_count() or 1):
+        raise PporError(f"--loop-core {core}: this machine has cores 0-{(os.cpu_count() or 1) - 1}")
+    return core
+
+
 def loop_core_split(loop_cpu: int | None) -> tuple[set[int] | None, set[int] | None]:
     """(the actors' cores, everyone else's) for ``ServicePlan.loop_cpu``; (None, None) where
     there is no second core to keep the rest on, or no affinity on this platform."""
     if loop_cpu is None or not hasattr(os, "sched_getaffinity"):
         return None, None
-    cpus = os.sched_getaffinity(0) | {loop_cpu}
     if loop_cpu not in range(os.cpu_count() or 1):
         raise PporError(f"loop core {loop_cpu} is not a core of this machine")
-    rest = cpus - {loop_cpu}
+    rest = os.sched_getaffinity(0) - {loop_cpu}
     return ({loop_cpu}, rest) if rest else (None, None)
 
 

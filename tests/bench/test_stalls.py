@@ -11,6 +11,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from ppor.bench.stalls import StallProbe, StealCounter, attribute, attribution_report
 from ppor.clock import RealtimeClock
 from ppor.finite_json import json_line
@@ -128,3 +130,54 @@ def test_a_command_gap_overlapping_a_late_packet_is_the_emulators() -> None:
     assert _link_gaps(stream) == 1
     assert _link_gaps({"gap_events_over_16ms": [[1.0, 0.02]]}) == 1
     assert _link_gaps({}) == 0
+
+
+def test_a_stall_the_loop_cores_probe_shared_is_the_cores() -> None:
+    """A stall the other core's probe missed but the loop core's own probe shared is the
+    core's: both woke late together. The rest stays own."""
+    probe = StallProbe(watch_cpu=0)
+    probe.stalls, probe.steals, probe.started_ns = [(1000 * MS, 30 * MS)], [], 0
+    core = StallProbe(cpu=0, priority=11)
+    core.stalls, core.started_ns, core.stopped_ns = [(2000 * MS, 9 * MS)], 0, 10_000 * MS
+    events = [(1005 * MS, 8 * MS), (1995 * MS, 6 * MS), (3000 * MS, 6 * MS)]
+    rep = attribution_report("overruns", events, probe, core_probe=core)
+    assert (rep["overruns_host"], rep["overruns_core"], rep["overruns_own"]) == (1, 1, 1)
+    assert rep["overruns_core_evidence_ms"] == [
+        {"loop": [1995.0, 6.0], "core_probe": [2000.0, 9.0]}
+    ]
+    assert rep["overruns_own_events_ms"] == [[3000.0, 6.0]]
+    # one 9 ms stall in 10 s: each of the 2 candidates spans 6 + 9 + 2 x 5 ms of it
+    assert rep["overruns_core_by_chance_expected"] == round(2 * 25 / 10_000, 3)
+    assert "overruns_core" not in attribution_report("overruns", events, probe)
+
+
+SPIN = """
+import os, sys, time
+os.sched_setaffinity(0, {int(sys.argv[1])})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+end = time.perf_counter() + 0.03
+while time.perf_counter() < end:
+    pass
+"""
+
+
+def _can_fifo() -> bool:
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except (AttributeError, PermissionError, OSError):
+        return False
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    return True
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or not _can_fifo(), reason="needs FIFO")
+def test_a_loop_cannot_delay_the_probe_that_outranks_it_on_its_core() -> None:
+    """The premise of the loop core's probe: a loop at FIFO 10 busy for 30 ms delays a probe
+    of its own priority on its core by about that long, and one a step above not at all."""
+    core = max(os.sched_getaffinity(0))
+    with StallProbe(priority=10, cpu=core) as same, StallProbe(priority=11, cpu=core) as above:
+        time.sleep(0.2)
+        subprocess.run([sys.executable, "-c", SPIN, str(core)], check=True, timeout=30)
+        time.sleep(0.2)
+    assert max((d for _, d in same.stalls), default=0) >= 25 * MS
+    assert max((d for _, d in above.stalls), default=0) < 25 * MS

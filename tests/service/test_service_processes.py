@@ -11,12 +11,13 @@ import time
 import pytest
 from service_support import SMALL, StatsWatch, learner_rows, plan
 
+from ppor.errors import PporError
 from ppor.learner.checkpoint import load_checkpoint
 from ppor.learner.trainer import greedy_policy_return, random_policy_return
 from ppor.policy.networks import Agent
 from ppor.protocol.chunk_log import ChunkLog
 from ppor.protocol.transport import free_port
-from ppor.service.run import Service, ServicePlan
+from ppor.service.run import Service, ServicePlan, resolve_loop_core
 
 
 def test_three_processes_learn_in_lockstep(tmp_path) -> None:
@@ -159,3 +160,15 @@ def test_the_loop_core_holds_the_actor_alone(tmp_path) -> None:
         codes = svc.stop_all()
     assert codes == {"actor": 0, "learner": 0, "replay": 0}
     assert os.sched_getaffinity(0) == own
+
+
+def test_loop_core_choices() -> None:
+    cores = sorted(os.sched_getaffinity(0))
+    assert resolve_loop_core("auto", "realtime") == (cores[-1] if len(cores) > 1 else None)
+    assert resolve_loop_core("auto", "fast") is None  # busy loops: the scheduler's
+    assert resolve_loop_core("auto", "realtime", actors=3) is None
+    assert resolve_loop_core("off", "realtime") is None
+    assert resolve_loop_core(str(cores[0]), "fast") == cores[0]
+    for bad in ("moon", "-1", str(os.cpu_count())):
+        with pytest.raises(PporError, match="--loop-core"):
+            resolve_loop_core(bad, "realtime")

@@ -145,7 +145,11 @@ def test_commands_flow_while_the_actor_is_blocked(kind: str) -> None:
     print(f"{len(during)} commands in {end - start:.3f} s, max gap {max(np.diff(times)):.4f} s")
     assert all(k == "speedj" for t, k in during if t < written + TIMEOUT - 0.01)
     after = [(t, k) for t, k in cmds if t > last]
-    stop = next(t for t, k in after if k == "stopj")
+    # On a loaded machine the block can outlast TIMEOUT: the link then rightly stops the arm
+    # during it, and its stopj ticks go on until it reads the newest action. Time the stale
+    # stop from there, not from a stopj the newest action had not reached yet.
+    resumed = next(t for t, k in after if k == "speedj")
+    stop = next(t for t, k in after if k == "stopj" and t > resumed)
     assert TIMEOUT - 0.02 <= stop - last <= TIMEOUT + 0.15  # stopj once the action is stale
     assert not any(k == "speedj" for t, k in after if t > stop)
 
