@@ -296,7 +296,8 @@ def run_service(plan: ServicePlan, batch_size: int, show_status: bool = True) ->
     console.print(
         f"[bold]ppor run[/] run={plan.run} env={plan.env} variant={plan.variant} "
         f"clock={plan.clock} steps={plan.steps} actors={plan.actors} hub={plan.endpoint} "
-        f"(router) -> {plan.out}"
+        f"(router) loop-core={'off' if svc.actor_cpus is None else min(svc.actor_cpus)} "
+        f"-> {plan.out}"
     )
     board = None
     live = None
