@@ -537,8 +537,11 @@ class ActorLoop:
         self.overruns += 1
 
     def overrun_events(self) -> list[tuple[int, int]]:
-        """The latest overrun cycles as (start ns, period ns), oldest first."""
-        return [(e[0], e[1]) for e in self._overrun_rows()]
+        """The latest overrun cycles, oldest first, each as the time it was late: (when it
+        should have ended, by how long it did not), ns. A stall that made it late overlaps
+        that stretch; one earlier in the period (while the loop slept) did not delay it."""
+        dt = self._dt_ns
+        return [(e[0] + dt, e[1] - dt) for e in self._overrun_rows()]
 
     def overrun_phases(self) -> list[dict[str, int]]:
         """Where each of the latest overrun cycles' period went, ns (OVERRUN_PHASES), oldest

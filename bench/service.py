@@ -26,10 +26,10 @@ from ppor.actor.options import ActorOptions
 from ppor.bench.common import other_cpu, report, training_load
 from ppor.bench.stalls import (
     StallProbe,
-    attribute,
     attribution_report,
     probe_floor,
     probe_summary,
+    split_events,
 )
 from ppor.errors import PporError
 from ppor.protocol import keys
@@ -111,6 +111,17 @@ def command(
             sub.close()
             codes = svc.stop_all()
     wall = time.monotonic() - t0
+    # every stall each probe saw, beside the run, for attribution checked again later
+    (folder / "stalls.json").write_text(
+        json.dumps(
+            {
+                "origin_ns": probe.started_ns,
+                "other_core": probe.stalls,
+                "loop_core": on_core.stalls if on_core is not None else None,
+                "loop_core_steal": probe.steals,
+            }
+        )  # fmt: skip
+    )
     final = folder / "actor-a0.json"
     doc = json.loads(final.read_text()) if final.exists() else {}
     events = [tuple(e) for e in doc.get("overrun_events_ns", [])]
@@ -198,10 +209,7 @@ def own_phases(
     that took the extra milliseconds is where to look."""
     if len(phases) != len(events):  # an actor from before the phases were logged
         return []
-    own = probe.explain(events)[0]
-    if core_probe is not None:
-        own = attribute(own, core_probe.stalls)[0]
-    own = set(own)
+    own = set(split_events(events, probe, core_probe)[0])
     return [
         {k: round(v / 1e6, 3) if v >= 0 else None for k, v in ph.items()}
         for ev, ph in zip(events, phases, strict=True)

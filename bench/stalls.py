@@ -220,12 +220,11 @@ def attribution_report(
     event the other core's probe missed but that one shared is ``core``: every task on the
     loop's core woke late together, which the loop's code cannot do to a task that outranks
     it (the host took that one core, or the kernel ran code there that does not yield)."""
-    own, host = probe.explain(events)
+    own, host, core = split_events(events, probe, core_probe)
     t0 = probe.started_ns if origin_ns is None else origin_ns
     core_fields: dict = {}
     if core_probe is not None:
-        chance = chance_coincidences(own, core_probe)
-        own, core = attribute(own, core_probe.stalls)
+        chance = chance_coincidences(own + [e for e, _ in core], core_probe)
         core_fields = {
             f"{name}_core": len(core),
             f"{name}_core_by_chance_expected": round(chance, 3),
@@ -247,6 +246,18 @@ def attribution_report(
             {"loop": _ms_event(e, t0), kind: _ms_event(p, t0)} for e, kind, p in host
         ],
     }
+
+
+def split_events(
+    events: list[Event], probe: StallProbe, core_probe: StallProbe | None = None
+) -> tuple[list[Event], list[tuple[Event, str, Event]], list[tuple[Event, Event]]]:
+    """(own, host, core): ``probe.explain``'s split, then the own events that the loop
+    core's probe shared taken out as ``core`` (each with its stall); no core probe, none."""
+    own, host = probe.explain(events)
+    if core_probe is None:
+        return own, host, []
+    own, core = attribute(own, core_probe.stalls)
+    return own, host, core
 
 
 def chance_coincidences(

@@ -346,10 +346,11 @@ def test_an_overrun_names_the_phase_its_time_went_to(ur5: gym.Env) -> None:
     loop.run(10)
     events, phases = loop.overrun_events(), loop.overrun_phases()
     assert len(events) == len(phases) == loop.overruns >= 1
-    (start, period), ph = max(zip(events, phases, strict=True), key=lambda e: e[0][1])
+    (due, late), ph = max(zip(events, phases, strict=True), key=lambda e: e[0][1])
     assert set(ph) == set(OVERRUN_PHASES)
     parts = ("tail", "swap", "act", "env", "wait")
-    assert sum(ph[k] for k in parts) == period  # the period, split without a gap
+    assert sum(ph[k] for k in parts) == 20_000_000 + late  # the period, split without a gap
+    assert late >= 40_000_000  # the event is the late stretch: from `due`, the period's end
     assert ph["env"] >= 60_000_000 and max(ph[k] for k in parts) == ph["env"]
     assert ph["clock_busy"] >= 60_000_000  # the loop's clock saw the work run long...
     assert ph["clock_late"] >= 30_000_000  # ...and woke that late after its deadline

@@ -181,3 +181,17 @@ def test_a_loop_cannot_delay_the_probe_that_outranks_it_on_its_core() -> None:
         time.sleep(0.2)
     assert max((d for _, d in same.stalls), default=0) >= 25 * MS
     assert max((d for _, d in above.stalls), default=0) < 25 * MS
+
+
+def test_the_service_bench_gives_the_phases_of_own_overruns_only() -> None:
+    from ppor.bench.service import own_phases
+
+    probe = StallProbe()
+    probe.stalls, probe.steals = [(1000 * MS, 30 * MS)], []
+    core = StallProbe(cpu=0, priority=11)
+    core.stalls = [(2000 * MS, 9 * MS)]
+    events = [(1005 * MS, 45 * MS), (1995 * MS, 46 * MS), (3000 * MS, 44 * MS)]
+    phases = [{"env": 44 * MS, "clock_late": k * MS} for k in (5, 6, 0)]
+    assert own_phases(events, phases, probe, core) == [{"env": 44.0, "clock_late": 0.0}]
+    assert len(own_phases(events, phases, probe)) == 2  # no core probe: the core one is own
+    assert own_phases(events, phases[:2], probe, core) == []  # an actor without phases
