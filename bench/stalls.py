@@ -149,6 +149,8 @@ class StallProbe:
     stalls: list[Event] = field(default_factory=list)
     steals: list[Event] = field(default_factory=list)  # the watched core's counter moving
     dropped: int = 0  # stalls and steals beyond ``capacity`` (counted, not kept)
+    started_ns: int = 0  # when the probe was up, and when it stopped (perf_counter_ns)
+    stopped_ns: int = 0
 
     def __enter__(self) -> StallProbe:
         ctx = mp.get_context("spawn")
@@ -265,7 +267,7 @@ def chance_coincidences(
 ) -> float:
     """How many of ``events`` would meet one of the probe's stalls by chance: each event's
     widened span times the probe's stall rate (stalls spread evenly over its run)."""
-    span = getattr(probe, "stopped_ns", 0) - getattr(probe, "started_ns", 0)
+    span = probe.stopped_ns - probe.started_ns
     if span <= 0 or not probe.stalls:
         return 0.0
     rate = len(probe.stalls) / span

@@ -115,9 +115,15 @@ def resolve_loop_core(spec: str, clock: str, actors: int = 1) -> int | None:
         core = int(spec)
     except ValueError:
         raise PporError(f"--loop-core {spec!r}: auto, off, or a core number") from None
-    if core not in range(os.cpu_count() or 1):
-        raise PporError(f"--loop-core {core}: this machine has cores 0-{(os.cpu_count() or 1) - 1}")
+    _check_core(core, "--loop-core")
     return core
+
+
+def _check_core(core: int, what: str) -> None:
+    """Refuse a core this process may not use (absent, or outside its ``taskset``)."""
+    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    if cpus and core not in cpus:
+        raise PporError(f"{what} {core}: this process may use cores {sorted(cpus)}")
 
 
 def loop_core_split(loop_cpu: int | None) -> tuple[set[int] | None, set[int] | None]:
@@ -125,8 +131,7 @@ def loop_core_split(loop_cpu: int | None) -> tuple[set[int] | None, set[int] | N
     there is no second core to keep the rest on, or no affinity on this platform."""
     if loop_cpu is None or not hasattr(os, "sched_getaffinity"):
         return None, None
-    if loop_cpu not in range(os.cpu_count() or 1):
-        raise PporError(f"loop core {loop_cpu} is not a core of this machine")
+    _check_core(loop_cpu, "loop core")
     rest = os.sched_getaffinity(0) - {loop_cpu}
     return ({loop_cpu}, rest) if rest else (None, None)
 
@@ -199,6 +204,8 @@ class Service:
             # them, or an actor from elsewhere, can (re)start at any time.
             self.hub: Transport = ZenohTransport.open(listen=[plan.endpoint], mode="router")
         except Exception as exc:
+            if self._own_cpus is not None:
+                os.sched_setaffinity(0, self._own_cpus)
             raise PporError(f"cannot listen on {plan.endpoint} (busy? try --port): {exc}") from None
         self.encoder = Encoder(plan.run, "run/supervisor")
         self.procs: dict[str, subprocess.Popen] = {}
