@@ -353,9 +353,12 @@ class SimulatedArm:
         for k, (h00, h10, h01, h11) in enumerate(_HERMITE, start=1):
             qk = q_sub[k]
             np.multiply(q_sub[0], h00, out=qk)
-            for weight, vec in ((h10, self._qd_prev), (h01, self._q_t), (h11, self._qd_t)):
-                np.multiply(vec, weight, out=term)
-                qk += term
+            np.multiply(self._qd_prev, h10, out=term)
+            qk += term
+            np.multiply(self._q_t, h01, out=term)
+            qk += term
+            np.multiply(self._qd_t, h11, out=term)
+            qk += term
         model, ctrl, ff = self.model, d.ctrl, d.qfrc_applied
         v_ref, v_next, acc = self._v_ref, self._v_next, self._acc
         for k in range(SUBSTEPS):
