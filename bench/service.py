@@ -120,7 +120,7 @@ def command(
                 "loop_core": on_core.stalls if on_core is not None else None,
                 "loop_core_steal": probe.steals,
             }
-        )  # fmt: skip
+        )
     )
     final = folder / "actor-a0.json"
     doc = json.loads(final.read_text()) if final.exists() else {}
