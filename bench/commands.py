@@ -56,7 +56,9 @@ def bench_floor(
 
 def bench_ur5_link(
     ticks: int = typer.Option(10_000, "--ticks", help="Controller ticks (8 ms) to measure."),
-    firmware: float = typer.Option(3.5, "--firmware", help="Emulated controller firmware."),
+    firmware: str = typer.Option(
+        "3.5", "--firmware", help="Emulated controller software, e.g. 3.15 or 5.12 (500 Hz)."
+    ),
     in_process: bool = typer.Option(
         False, "--in-process", help="Run the emulator in this process (shares the GIL)."
     ),

@@ -36,18 +36,28 @@ from ppor.ur5.link.arm import Communicator
 from ppor.ur5.link.comm_process import LINK_PRIORITY, ProcessCommunicator
 from ppor.ur5.link.communicator import FaultEvent, LinkConfig, UR5Communicator
 from ppor.ur5.link.dashboard import DashboardClient
+from ppor.ur5.link.versions import format_version, parse_version
 
 FAULTS = (("pstop", "protective stop"), ("stall 0.4", "stale stream"), ("truncate", "malformed"))
 COMMS = ("process", "thread")
 EMULATOR_PRIORITY = 20  # above the link process (11) and the actor's loop (10)
 
 
+def _firmware_text(firmware: str | tuple[int, ...] | float) -> str:
+    """The version as text. A float is taken as written (3.5 -> "3.5") for the callers that
+    still pass one; 3.10 cannot be given that way, so new code passes strings."""
+    if isinstance(firmware, tuple):
+        return format_version(firmware)
+    return format_version(parse_version(str(firmware)))
+
+
 @contextlib.contextmanager
 def local_emulator(
-    firmware: float, in_process: bool = False, limits: str = "physical"
+    firmware: str | tuple[int, ...] | float, in_process: bool = False, limits: str = "physical"
 ) -> Iterator[tuple[int, int]]:
     """A local emulator (``limits``: its joint-limit preset); yields (realtime port,
     dashboard port)."""
+    firmware = _firmware_text(firmware)
     if in_process:
         from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator
 
@@ -59,7 +69,7 @@ def local_emulator(
             emu.close()
         return
     cmd = [sys.executable, "-m", "ppor.ur5.link.commands", "ur5-emulator"]
-    cmd += ["--port", "0", "--dashboard-port", "0", "--firmware", str(firmware)]
+    cmd += ["--port", "0", "--dashboard-port", "0", "--firmware", firmware]
     cmd += ["--joint-limits", limits]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     _as_controller(proc.pid)
@@ -151,8 +161,9 @@ def _new_fault(comm: Communicator, before: int, timeout: float) -> FaultEvent | 
 
 
 def _late_packet_overlaps(start: float, length: float, stream: dict[str, Any]) -> bool:
-    """Whether a late state packet (a packet gap over 12 ms) overlaps this interval (s)."""
-    late = stream.get("packet_gap_events_over_12ms", [])
+    """Whether a late state packet (a packet gap over 1.5 stream periods) overlaps this
+    interval (s)."""
+    late = stream.get("packet_gap_events_late", [])
     return any(p < start + length and start < p + p_len for p, p_len in late)
 
 
@@ -180,7 +191,8 @@ def gap_attribution(stream: dict[str, Any], probe: StallProbe) -> dict[str, Any]
             {"gap": _ms_pair(e, t0), kind: _ms_pair(q, t0)} for e, kind, q in host
         ],
         "gaps_over_16ms_host_by_steal": sum(kind == "steal" for _, kind, _ in host),
-        "emulator_packets_late_over_8_8ms": stream.get("packets_late_over_8_8ms"),
+        "emulator_packets_late": stream.get("packets_late"),
+        "emulator_stream_period_ms": stream.get("stream_period_ms"),
         "emulator_packet_interval_p99_ms": stream.get("packet_intervals_ms", {}).get("p99"),
     }
 
@@ -196,7 +208,7 @@ def _ms(seconds: float | None) -> float | None:
 def run_ur5_link_bench(
     ticks: int = 10_000,
     *,
-    firmware: float = 3.5,
+    firmware: str = "3.5",
     in_process: bool = False,
     comm: str = "process",
     gil_load: bool = False,

@@ -14,8 +14,11 @@ from ppor.ur5.link.dashboard import DashboardClient, DashboardError, ProtectiveS
 from ppor.ur5.sim.setups import UR5_DEFAULT
 
 
-@pytest.mark.parametrize(("firmware", "size"), [(3.0, 1044), (3.3, 1060), (3.5, 1108)])
-def test_layout_is_detected_from_the_stream(firmware: float, size: int) -> None:
+@pytest.mark.parametrize(
+    ("firmware", "size"),
+    [("3.0", 1044), ("3.3", 1060), ("3.5", 1108), ("3.15", 1116), ("5.4", 1116), ("5.12", 1196)],
+)
+def test_layout_is_detected_from_the_stream(firmware: str, size: int) -> None:
     with link({"firmware": firmware}) as (emu, comm):
         state = comm.state()
         assert state is not None and state.message_size == size
@@ -26,11 +29,11 @@ def test_layout_is_detected_from_the_stream(firmware: float, size: int) -> None:
 
 
 def test_mismatched_firmware_never_yields_a_state() -> None:
-    with emulator(firmware=3.5) as emu:
+    with emulator(firmware="3.5") as emu:
         config = LinkConfig(
-            port=emu.port, dashboard_port=emu.dashboard_port, firmware=3.2, reconnect=False
+            port=emu.port, dashboard_port=emu.dashboard_port, firmware="3.2", reconnect=False
         )
-        with pytest.raises(LinkError, match="1108-byte packets, but firmware with 1060"):
+        with pytest.raises(LinkError, match="1108-byte packets, but firmware 3.2 with 1060"):
             UR5Communicator(config).start(wait=0.5)
 
 

@@ -30,7 +30,7 @@ def run_episode(env, rng: np.random.Generator, steps: int):  # type: ignore[no-u
 
 
 def test_episode_runs_end_to_end_through_the_emulator() -> None:
-    with emulator(firmware=3.5, limits="ur5-default") as emu:
+    with emulator(firmware="3.5", limits="ur5-default") as emu:
         env = make_ur5_link_env(
             "127.0.0.1", emu.port, emu.dashboard_port, seed=3, episode_steps=EPISODE
         )
@@ -91,7 +91,7 @@ def test_fault_aborts_the_episode_and_the_next_reset_recovers() -> None:
 @pytest.mark.slow
 def test_full_episodes_with_default_link_settings() -> None:
     """Two full 100-step episodes with SenseAct's defaults (2 s unlock, 0.5 s timeout)."""
-    with emulator(firmware=3.3, limits="ur5-default") as emu:
+    with emulator(firmware="3.3", limits="ur5-default") as emu:
         env = make_ur5_link_env("127.0.0.1", emu.port, emu.dashboard_port, seed=7)
         try:
             rng = np.random.default_rng(7)

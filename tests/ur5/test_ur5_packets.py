@@ -10,11 +10,14 @@ import pytest
 from ppor.ur5.link.packets import (
     LAYOUTS,
     PacketError,
+    PacketFramer,
     build_packet,
     layout_for_firmware,
+    layout_for_version,
     parse_packet,
     state_to_bytes,
 )
+from ppor.ur5.link.versions import VersionError, parse_version
 
 # Offsets copied from ../shared/reference/ur5-senseact-facts.md (and UR's client-interface
 # description for the 1044 layout's tail), written out here so the test does not share the
@@ -46,7 +49,11 @@ OFFSETS = {
 }
 OFFSETS_1060 = {"program_state": (1052, 1)}
 OFFSETS_1108 = {"elbow_position": (1060, 3), "elbow_velocity": (1084, 3)}
-INTEGERS = {"digital_input_bits": 5.0, "robot_mode": 7.0, "safety_mode": 1.0}
+OFFSETS_1116 = {"safety_status": (1108, 1)}  # ur_modern_driver PR #334, UR's RealTime 5.9
+# UR's RealTime 5.10: payload mass, CoG (x, y, z), inertia (Ixx, Iyy, Izz, Ixy, Ixz, Iyz)
+OFFSETS_1196 = {"payload_mass": (1116, 1), "payload_cog": (1124, 3), "payload_inertia": (1148, 6)}
+INTEGERS = {"digital_input_bits": 5.0, "robot_mode": 7.0, "safety_mode": 1.0, "safety_status": 1.0}
+SIZES = [1044, 1060, 1108, 1116, 1196]
 
 
 def hand_packet(size: int, seed: int = 0) -> tuple[bytes, dict[str, np.ndarray]]:
@@ -54,8 +61,12 @@ def hand_packet(size: int, seed: int = 0) -> tuple[bytes, dict[str, np.ndarray]]
     table = dict(OFFSETS)
     if size >= 1060:
         table |= OFFSETS_1060
-    if size == 1108:
+    if size >= 1108:
         table |= OFFSETS_1108
+    if size >= 1116:
+        table |= OFFSETS_1116
+    if size >= 1196:
+        table |= OFFSETS_1196
     buf = bytearray(size)
     struct.pack_into(">i", buf, 0, size)
     values: dict[str, np.ndarray] = {}
@@ -71,7 +82,7 @@ def hand_packet(size: int, seed: int = 0) -> tuple[bytes, dict[str, np.ndarray]]
     return bytes(buf), values
 
 
-@pytest.mark.parametrize("size", [1044, 1060, 1108])
+@pytest.mark.parametrize("size", SIZES)
 def test_parser_reads_hand_packed_fields(size: int) -> None:
     raw, values = hand_packet(size, seed=size)
     state = parse_packet(raw)
@@ -82,7 +93,9 @@ def test_parser_reads_hand_packed_fields(size: int) -> None:
     assert isinstance(state.robot_mode, int) and state.robot_mode == 7
     assert isinstance(state.safety_mode, int) and state.safety_mode == 1
     assert (state.program_state is None) == (size == 1044)
-    assert (state.elbow_position is None) == (size != 1108)
+    assert (state.elbow_position is None) == (size < 1108)
+    assert (state.safety_status is None) == (size < 1116)
+    assert (state.payload_inertia is None) == (size < 1196)
 
 
 def test_state_arrays_are_read_only() -> None:
@@ -91,7 +104,7 @@ def test_state_arrays_are_read_only() -> None:
         state.q_actual[0] = 1.0
 
 
-@pytest.mark.parametrize("size", [1044, 1060, 1108])
+@pytest.mark.parametrize("size", SIZES)
 def test_builder_round_trips_and_matches_hand_packing(size: int) -> None:
     raw, values = hand_packet(size, seed=1)
     state = parse_packet(raw)
@@ -100,14 +113,72 @@ def test_builder_round_trips_and_matches_hand_packing(size: int) -> None:
     assert build_packet(size, values) == raw
 
 
-def test_layout_sizes_match_firmware() -> None:
-    assert layout_for_firmware(3.5).size == 1108
-    assert layout_for_firmware(3.4).size == 1060
-    assert layout_for_firmware(3.2).size == 1060
-    assert layout_for_firmware(3.1).size == 1044
-    assert sorted(LAYOUTS) == [1044, 1060, 1108]
+@pytest.mark.parametrize(
+    ("version", "size"),
+    [
+        ("3.0", 1044),
+        ("3.1", 1044),
+        ("3.2", 1060),
+        ("3.4", 1060),
+        ("3.5", 1108),
+        ("3.9", 1108),
+        ("3.10", 1116),  # the float 3.10 is 3.1: the reason versions are tuples
+        ("3.15.7.106331", 1116),
+        ("5.4", 1116),
+        ("5.9", 1116),
+        ("5.10", 1196),
+        ("5.12.2", 1196),
+        ((5, 23), 1196),
+    ],
+)
+def test_layout_sizes_match_the_software_version(version: str, size: int) -> None:
+    layout = layout_for_version(version)
+    assert layout is not None and layout.size == size
+    assert sorted(LAYOUTS) == SIZES
+
+
+def test_versions_without_a_settled_layout() -> None:
+    assert layout_for_version("5.2") is None  # detected from the first packet instead
+    with pytest.raises(PacketError, match="no source settles .* 5.2"):
+        layout_for_firmware("5.2")
     with pytest.raises(PacketError, match="older than 3.0"):
-        layout_for_firmware(1.8)
+        layout_for_version("1.8")
+
+
+def test_versions_are_tuples_never_floats() -> None:
+    assert parse_version("3.10") == (3, 10) != parse_version("3.1")
+    assert parse_version("5.12.2.1101534") == (5, 12, 2, 1101534)
+    with pytest.raises(VersionError, match="not a float"):
+        parse_version(3.10)  # type: ignore[arg-type]
+    with pytest.raises(VersionError, match="cannot read"):
+        parse_version("five")
+
+
+def test_a_longer_packet_of_a_newer_version_is_read_by_its_known_prefix(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    raw, values = hand_packet(1116, seed=3)
+    longer = struct.pack(">i", 1260) + raw[4:] + bytes(144)
+    state = parse_packet(longer)
+    assert state.message_size == 1260
+    np.testing.assert_array_equal(state.q_actual, values["q_actual"])
+    assert state.safety_status == 1 and state.payload_mass is None
+    assert state_to_bytes(state) == longer
+    # A configured 5.12 (1196) accepts it as newer; a configured 3.5 (1108) does too, but no
+    # configuration accepts another known layout's size.
+    with caplog.at_level("WARNING"):
+        for _ in range(2):
+            assert PacketFramer(1196, "5.12").feed(longer + longer) == [longer, longer]
+    assert sum("1260-byte realtime packets" in r.message for r in caplog.records) == 1
+    with pytest.raises(PacketError, match="1116-byte packets, but firmware 5.12 with 1196"):
+        PacketFramer(1196, "5.12").feed(raw)
+
+
+@pytest.mark.parametrize("size", [1120, 1117, 5000, -8])
+def test_sizes_no_layout_explains_are_refused(size: int) -> None:
+    raw = struct.pack(">i", size) + bytes(max(0, size - 4))
+    with pytest.raises(PacketError, match=f"unknown realtime packet size {size}"):
+        PacketFramer().feed(raw)
 
 
 def test_unknown_size_is_a_clear_error() -> None:

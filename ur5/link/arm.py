@@ -61,6 +61,9 @@ def to_arm_state(state: RealtimeState | LinkState) -> ArmState:
     )
 
 
+_EARLY = 0.001  # s: a packet this close before a tick's time counts as that tick's
+
+
 class LinkArm:
     """A UR5 (real or emulated) reached through a started communicator (process or thread)."""
 
@@ -74,6 +77,7 @@ class LinkArm:
         self._state = to_arm_state(state)
         self._target = np.zeros(3)
         self._last_unlock = -math.inf
+        self._due: float | None = None  # controller time the next tick is due
 
     # ---- commands ------------------------------------------------------------------------
     def speedj(self, qd: Sequence[float], a: float, t_min: float) -> None:
@@ -99,12 +103,26 @@ class LinkArm:
 
     # ---- state ---------------------------------------------------------------------------
     def tick(self) -> ArmState:
-        """Wait for the controller's next state packet (at most two stale limits)."""
+        """Wait until the controller's clock reaches the next 8 ms tick (at most two stale
+        limits): one packet at 125 Hz, four at 500 Hz, so the reacher samples the newest state
+        at 125 Hz, as SenseAct does, whatever the stream's rate. Ticks are due on a fixed
+        schedule of controller time, so a late wake-up does not stretch the steps after it;
+        a wake-up more than a tick late (or a new controller clock) starts a new schedule."""
         comm = self.communicator
-        got = comm.wait_state(self._seq, 2 * comm.config.stale_limit + TICK)
-        if got is not None:
-            self._seq, state = got
-            self._state = to_arm_state(state)
+        due = self._state.time + TICK if self._due is None else self._due
+        deadline = time.monotonic() + 2 * comm.config.stale_limit + TICK
+        newest = None
+        while (left := deadline - time.monotonic()) > 0:
+            got = comm.wait_state(self._seq, left)
+            if got is None:
+                break
+            self._seq, newest = got
+            if newest.time >= due - _EARLY or newest.time < due - 2 * TICK:
+                break
+        if newest is not None:
+            self._state = to_arm_state(newest)
+            late = newest.time - due
+            self._due = due + TICK if -_EARLY <= late < TICK else newest.time + TICK
         return self._state
 
     def state(self) -> ArmState:
@@ -178,7 +196,7 @@ def connect_ur5(
     port: int = 30003,
     dashboard_port: int = 29999,
     *,
-    firmware: float | None = None,
+    firmware: str | tuple[int, ...] | None = None,
     wait: float = 5.0,
     in_process: bool = False,
     link_priority: int = LINK_PRIORITY,

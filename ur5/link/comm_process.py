@@ -65,13 +65,8 @@ from ppor.ipc.seqlock import SeqlockRecord
 from ppor.ipc.spawn import bare_main
 from ppor.ur5.link.communicator import UR5Communicator, _Command
 from ppor.ur5.link.faults import FaultEvent, FaultKind, LinkConfig, LinkError, LinkStats
-from ppor.ur5.link.urscript import (
-    URScriptError,
-    check_speedj,
-    format_movej,
-    format_speedj,
-    format_stopj,
-)
+from ppor.ur5.link.urscript import URScriptError, check_speedj, format_movej, format_stopj
+from ppor.ur5.link.versions import CB3_PERIOD
 
 __all__ = [
     "KILLED",
@@ -138,7 +133,7 @@ MOTION = _Layout(("order", 1), ("kind", 1), ("qd", 6), ("a", 1), ("t_min", 1), (
 _COUNTERS = ("connects", "packets", "speedj_sent", "stopj_sent", "movej_sent", "refused")
 STATUS = _Layout(
     *((name, 1) for name in ("faults", "halted", "fatal", "connected", "stale", "in_pstop")),
-    *((name, 1) for name in (*_COUNTERS, "unlocks", "packet_size")),
+    *((name, 1) for name in (*_COUNTERS, "unlocks", "packet_size", "stream_period")),
     *((name, 1) for name in ("alive_at", "alive_tick", "lost_at", "lost_tick", "lost_stopj_at")),
     ("lost_reason", 1),
     ("closed", 1),
@@ -387,6 +382,7 @@ class _ChildCommunicator(UR5Communicator):
             for name in (*_COUNTERS, "unlocks"):
                 v[at[name]] = getattr(stats, name)
             v[at["packet_size"]] = stats.packet_size or 0
+            v[at["stream_period"]] = self._period
             v[at["alive_at"]], v[at["alive_tick"]] = self._alive
             if self._lost is not None:
                 reason, lost_at, lost_tick, stop_at = self._lost
@@ -416,7 +412,7 @@ class _ChildCommunicator(UR5Communicator):
                     self._cmd = _Command("stopj", format_stopj(float(v[at["a"]])), stamp)
                 return
             try:
-                line = format_speedj(v[at["qd"]], float(v[at["a"]]), float(v[at["t_min"]]))
+                line = self.speedj_line(v[at["qd"]], float(v[at["a"]]), float(v[at["t_min"]]))
             except URScriptError as exc:
                 log.error("speedj refused: %s", exc)
                 self.stats.refused += 1
@@ -879,8 +875,17 @@ class ProcessCommunicator:
             and not status[at["in_pstop"]]
             and state is not None
             and state.safety_mode in (1, 2)
-            and time.monotonic() - state_at < self.config.stale_limit
+            and time.monotonic() - state_at < self.stale_after()
         )
+
+    @property
+    def stream_period(self) -> float:
+        """Seconds between the controller's state packets, as the link process measured."""
+        return float(self._status()[STATUS.at["stream_period"]]) or CB3_PERIOD
+
+    def stale_after(self) -> float:
+        """No packet for this long is a stale stream: ``stale_limit`` at 125 Hz, scaled."""
+        return self.config.stale_limit * self.stream_period / CB3_PERIOD
 
     def recover(self, timeout: float = 5.0) -> bool:
         """Wait until the link is healthy, then lift the halt; False on a fatal fault/timeout."""
@@ -916,7 +921,8 @@ class ProcessCommunicator:
         counts = {name: int(status[at[name]]) for name in (*_COUNTERS, "unlocks")}
         counts["refused"] += self._refused
         size = int(status[at["packet_size"]])
-        return LinkStats(**counts, packet_size=size or None)
+        period = float(status[at["stream_period"]]) or None
+        return LinkStats(**counts, packet_size=size or None, stream_period=period)
 
     def _sync_faults(self) -> None:
         self._exited()

@@ -18,8 +18,14 @@ def ur5_emulator(
     host: str = typer.Option("127.0.0.1", "--host", help="Interface to listen on (loopback)."),
     port: int = typer.Option(30003, "--port", help="Realtime port (0: any free port)."),
     dashboard_port: int = typer.Option(29999, "--dashboard-port", help="Dashboard port (0: any)."),
-    firmware: float = typer.Option(
-        3.5, "--firmware", help="3.0-3.1: 1044, 3.2-3.4: 1060, 3.5+: 1108 B."
+    firmware: str = typer.Option(
+        "3.5",
+        "--firmware",
+        help="3.0-3.1: 1044 B, 3.2-3.4: 1060, 3.5-3.9: 1108, 3.10-3.15 and 5.4-5.9: 1116, "
+        "5.10+: 1196; 5.x streams at 500 Hz.",
+    ),
+    packet_extra: int = typer.Option(
+        0, "--packet-extra", help="Zero bytes after the layout (a newer version's longer packet)."
     ),
     starve_limit: float = typer.Option(
         0.2, "--starve-limit", help="Protective stop after this long without commands while moving."
@@ -33,7 +39,7 @@ def ur5_emulator(
     ),
     duration: float | None = typer.Option(None, "--duration", help="Exit after this many s."),
     rt_priority: int = typer.Option(
-        20, "--rt-priority", min=0, max=99, help="SCHED_FIFO priority of the 125 Hz stream."
+        20, "--rt-priority", min=0, max=99, help="SCHED_FIFO priority of the state stream."
     ),
 ) -> None:
     """Serve a MuJoCo UR5 as a UR controller (realtime + dashboard ports) until Ctrl-C.
@@ -44,6 +50,7 @@ def ur5_emulator(
     import logging
 
     from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator, parse_fault_spec, serve
+    from ppor.ur5.link.versions import format_version
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
@@ -60,16 +67,18 @@ def ur5_emulator(
             limits=joint_limits,
             seed=seed,
             rt_priority=rt_priority,
+            packet_extra=packet_extra,
         )
         emu = UR5Emulator(config)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, PporError) as exc:
         raise PporError(f"ur5-emulator: {exc}") from exc
     emu.start()
     ready = {
         "realtime_port": emu.port,
         "dashboard_port": emu.dashboard_port,
-        "firmware": firmware,
-        "packet_size": emu.layout.size,
+        "firmware": format_version(emu.version),
+        "packet_size": emu.packet_size,
+        "stream_hz": round(1.0 / emu.period),
     }
     print(json.dumps(ready), flush=True)
     try:

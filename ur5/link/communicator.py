@@ -1,10 +1,14 @@
 """The real-robot communicator: a SenseAct-style thread between a UR controller and the actor.
 
-The thread owns the realtime socket (port 30003). Each state packet the controller streams
-(125 Hz) is framed, parsed and published to a shared buffer, and answers with one command
-line built from the newest action in another shared buffer: ``speedj`` while the action is
-fresh, ``stopj`` once it is older than ``speedj_timeout``. Callers never block on the
-socket; they write actions and read the newest state under a lock.
+The thread owns the realtime socket (port 30003). Every state packet the controller streams
+(125 Hz on a CB3, 500 Hz on an e-series) is framed, parsed and published to a shared buffer,
+so the newest state is always the one read. One command line per control tick
+(``command_period``, 8 ms, counted on the controller's own clock) answers it, built from the
+newest action in another shared buffer: ``speedj`` while the action is fresh, ``stopj`` once
+it is older than ``speedj_timeout``. A speedj's ``t`` is at least the command period, so it
+never runs out between two commands. Callers never block on the socket; they write actions
+and read the newest state under a lock. The stale-stream limit scales with the stream's
+period, which the controller's clock tells (the smallest step of its ``time`` field).
 
 Every fault (disconnect, stale stream, malformed packet, protective stop, e-stop or another
 fatal safety mode) is detected in the thread, answered at once with ``stopj`` where the link
@@ -40,6 +44,7 @@ from ppor.ur5.link.packets import (
     parse_packet,
 )
 from ppor.ur5.link.urscript import URScriptError, format_movej, format_speedj, format_stopj
+from ppor.ur5.link.versions import CB3_PERIOD, stream_period
 
 __all__ = [
     "FaultEvent",
@@ -96,6 +101,8 @@ class UR5Communicator:
         self._thread = threading.Thread(target=self._run, name="ur5-communicator", daemon=True)
         self._unlocker = threading.Thread(target=self._unlock_loop, name="ur5-unlock", daemon=True)
         self._last_time: float | None = None
+        self._period = stream_period(self.config.version)
+        self._last_cmd_t: float | None = None  # controller time of the last tick's command
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, wait: float | None = 2.0) -> UR5Communicator:
@@ -167,11 +174,16 @@ class UR5Communicator:
     def speedj(self, qd: Sequence[float], a: float = 1.4, t_min: float = 0.008) -> bool:
         """Set the newest velocity action; False (and nothing sent) while halted."""
         try:
-            line = format_speedj(qd, a, t_min)
+            line = self.speedj_line(qd, a, t_min)
         except URScriptError as exc:
             log.error("speedj refused: %s", exc)
             return self._refuse()
         return self._set_command("speedj", line)
+
+    def speedj_line(self, qd: Sequence[float], a: float, t_min: float) -> str:
+        """The speedj line, its ``t`` raised to the command period so that it lasts until the
+        next command (raises URScriptError on a non-finite value)."""
+        return format_speedj(qd, a, max(t_min, self.config.command_period))
 
     def stopj(self, a: float = 2.0) -> None:
         """Decelerate to rest; always accepted, sent on every tick until another command."""
@@ -205,6 +217,15 @@ class UR5Communicator:
         with self._lock:
             return self._connected
 
+    @property
+    def stream_period(self) -> float:
+        """Seconds between the controller's state packets (8 ms until it shows otherwise)."""
+        return self._period
+
+    def stale_after(self) -> float:
+        """No packet for this long is a stale stream: ``stale_limit`` at 125 Hz, scaled."""
+        return self.config.stale_limit * self._period / CB3_PERIOD
+
     def healthy(self) -> bool:
         """Connected, streaming, in a normal or reduced safety mode, and no fatal fault."""
         with self._lock:
@@ -216,7 +237,7 @@ class UR5Communicator:
                 and not self._in_pstop
                 and state is not None
                 and state.safety_mode in (SAFETY_NORMAL, SAFETY_REDUCED)
-                and time.monotonic() - self._state_at < self.config.stale_limit
+                and time.monotonic() - self._state_at < self.stale_after()
             )
 
     def recover(self, timeout: float = 5.0) -> bool:
@@ -374,14 +395,15 @@ class UR5Communicator:
             halted = self._halt is not None
         if halted:  # coming back from a fault: the first thing the controller hears is a stop
             self._send_line(format_stopj(self.config.fault_stop_a), "stopj")
-        framer = PacketFramer(self.config.expected_size())
+        framer = PacketFramer(self.config.expected_size(), self.config.firmware_label())
         last_rx = time.monotonic()
         self._last_time = None
+        self._last_cmd_t = None
         with self._lock:
             self._stale = False
         while not self._closing.is_set():
             now = time.monotonic()
-            limit = self.config.reconnect_after if self._stale else self.config.stale_limit
+            limit = self.config.reconnect_after if self._stale else self.stale_after()
             wait = max(0.0, min(0.05, last_rx + limit - now))
             readable, _, _ = select.select([sock], [], [], wait)
             now = time.monotonic()
@@ -393,7 +415,7 @@ class UR5Communicator:
                         self._fault(
                             FaultKind.STALE_STREAM,
                             f"no state packet for {now - last_rx:.3f} s "
-                            f"(limit {self.config.stale_limit} s)",
+                            f"(limit {self.stale_after():.3f} s)",
                             now,
                         )
                     else:
@@ -435,23 +457,45 @@ class UR5Communicator:
             newest = states[-1]
             self.stats.packets += len(states)
             self.stats.packet_size = newest.message_size
+            self.stats.stream_period = self._period
             with self._state_cv:
                 self._state = newest
                 self._state_seq += len(states)
                 self._state_at = now
                 self._state_cv.notify_all()
             self._check_safety(newest, now)
-            answer = self._tick_line(now)
-            if answer is not None and self._send_line(answer[1], answer[0]) is None:
-                with self._send_lock:
-                    self._sock = None
-                self._fault(FaultKind.DISCONNECTED, "sending a command failed", time.monotonic())
+            if not self._answer(newest.time, now):
                 return
+
+    def _answer(self, controller_time: float, now: float) -> bool:
+        """Send this tick's command if one is due; False when the send failed (link down).
+
+        Called for every burst of packets, so the hooks see every state; a command leaves
+        once per ``command_period`` of controller time (a movej at once)."""
+        last = self._last_cmd_t
+        due = last is None or (
+            controller_time - last >= self.config.command_period - 0.5 * self._period - 1e-6
+        )
+        answer = self._tick_line(now)
+        if answer is None or not (due or answer[0] == "movej"):
+            return True
+        if answer[0] != "movej":
+            self._last_cmd_t = controller_time
+        if self._send_line(answer[1], answer[0]) is None:
+            with self._send_lock:
+                self._sock = None
+            self._fault(FaultKind.DISCONNECTED, "sending a command failed", time.monotonic())
+            return False
+        return True
 
     def _check_time(self, state: RealtimeState) -> None:
         last = self._last_time
-        if last is not None and not (last <= state.time < last + 60.0):
-            raise PacketError(f"controller time jumped from {last} to {state.time}")
+        if last is not None:
+            if not (last <= state.time < last + 60.0):
+                raise PacketError(f"controller time jumped from {last} to {state.time}")
+            step = state.time - last
+            if 0.0005 < step < 0.75 * self._period:  # a faster stream than assumed
+                self._period = round(step, 4)
         self._last_time = state.time
 
     def _check_safety(self, state: RealtimeState, now: float) -> None:

@@ -1,8 +1,11 @@
-"""A UR controller emulator: the realtime (30003) and dashboard (29999) servers of a CB3,
-backed by the MuJoCo :class:`~ppor.ur5.sim.arm.SimulatedArm`.
+"""A UR controller emulator: the realtime (30003) and dashboard (29999) servers of a CB3 or an
+e-series controller, backed by the MuJoCo :class:`~ppor.ur5.sim.arm.SimulatedArm`.
 
 It lets every test and demo run the real communicator over real TCP. Every 8 ms it ticks the
-arm and streams a state packet in the chosen firmware layout; it executes the speedj/stopj/
+arm; it streams a state packet in the chosen firmware's layout at that firmware's rate: every
+8 ms for a CB3 (3.x), every 2 ms for an e-series (5.x). The arm integrates at 125 Hz, so at
+500 Hz four packets carry each tick's state, with the controller time 2 ms apart (a real
+e-series interpolates; nothing here reads between ticks). It executes the speedj/stopj/
 movej lines it receives and logs and ignores anything else, as a controller rejects a
 program it cannot compile. Like a controller it protective-stops when starved of commands
 while moving under speedj, or when a joint moves further past its limit.
@@ -26,8 +29,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ppor.ur5.link.dashboard import DashboardServer
-from ppor.ur5.link.packets import LAYOUTS, build_packet, layout_for_firmware
+from ppor.ur5.link.packets import build_packet, layout_for_firmware, layout_for_size
 from ppor.ur5.link.urscript import MoveJ, SpeedJ, StopJ, URScriptError, parse_command
+from ppor.ur5.link.versions import (
+    Version,
+    format_version,
+    parse_version,
+    stream_period,
+)
 from ppor.ur5.sim.arm import TICK, ArmState, RobotMode, SafetyMode, SimulatedArm
 from ppor.ur5.sim.monitor import SafetyMonitor
 from ppor.ur5.sim.setups import UR5_DEFAULT
@@ -74,7 +83,7 @@ class EmulatorConfig:
     host: str = "127.0.0.1"
     port: int = 30003  # 0 picks a free port
     dashboard_port: int = 29999
-    firmware: float = 3.5
+    firmware: str | Version = "3.5"  # a version string or tuple, never a float
     starve_limit: float = 0.2  # s without a command while moving under speedj -> pstop
     moving_speed: float = 0.05  # rad/s: faster than this counts as moving
     limits: str = "physical"
@@ -84,6 +93,17 @@ class EmulatorConfig:
     # SCHED_FIFO priority of the 125 Hz tick thread (0: normal scheduling). Above the
     # actor's (10): it stands in for a controller, whose clock nothing of ours delays.
     rt_priority: int = 20
+    # bytes of zeros after the layout's fields: a newer minor version's longer packet
+    packet_extra: int = 0
+
+    def __post_init__(self) -> None:
+        self.firmware = parse_version(self.firmware)
+        if self.packet_extra < 0 or self.packet_extra % 8:
+            raise ValueError(f"packet_extra {self.packet_extra} is not a multiple of 8 bytes")
+
+    @property
+    def version(self) -> Version:
+        return parse_version(self.firmware)
 
 
 @dataclass(frozen=True)
@@ -141,7 +161,11 @@ class UR5Emulator:
 
     def __init__(self, config: EmulatorConfig | None = None) -> None:
         self.config = config or EmulatorConfig()
-        self.layout = layout_for_firmware(self.config.firmware)
+        self.version = self.config.version
+        self.layout = layout_for_firmware(self.version)
+        self.packet_size = self.layout.size + self.config.packet_extra
+        self.period = stream_period(self.version)  # s between packets
+        self._per_tick = round(TICK / self.period)  # packets per arm tick
         self._limits = joint_limits(self.config.limits)
         self.arm = SimulatedArm(self.config.q0, seed=self.config.seed)
         # UR5_default's box and speed_max, watched every tick in wall time (under _arm_lock)
@@ -188,12 +212,13 @@ class UR5Emulator:
         for thread in self._threads:
             thread.start()
         log.info(
-            "ur5 emulator: realtime %s:%d, dashboard %d, firmware %s (%d-byte packets)",
+            "ur5 emulator: realtime %s:%d, dashboard %d, firmware %s (%d-byte packets, %.0f Hz)",
             self.config.host,
             self.port,
             self.dashboard_port,
-            self.config.firmware,
-            self.layout.size,
+            format_version(self.version),
+            self.packet_size,
+            1.0 / self.period,
         )
         return self
 
@@ -239,7 +264,7 @@ class UR5Emulator:
     def send_truncated(self, nbytes: int | None = None) -> None:
         """Send only the first ``nbytes`` of the next packet, then carry on streaming."""
         self._event("truncate")
-        self._inject_truncate = nbytes if nbytes is not None else self.layout.size // 2 + 3
+        self._inject_truncate = nbytes if nbytes is not None else self.packet_size // 2 + 3
 
     def send_garbage(self, nbytes: int = 64) -> None:
         """Send ``nbytes`` of random bytes (with an impossible size header) before the next
@@ -353,12 +378,18 @@ class UR5Emulator:
         cmd_times = np.array([c.t for c in cmds])
         packet_times = np.array([t for _, t in packets])
         intervals = np.diff(packet_times) * 1000.0
+        period_ms = 1000.0 * self.period
         return {
             "gaps": gap_stats(cmd_times),
             "gap_events_over_16ms": gap_events(cmd_times),
             "packet_gaps": gap_stats(packet_times),
-            # the emulator's own timekeeping: a controller streams every 8 ms
+            # the emulator's own timekeeping: a controller streams every period, on time;
+            # a packet over 1.1 periods apart is late, one over 1.5 periods a hiccup
+            "stream_period_ms": period_ms,
             "packet_intervals_ms": _percentiles(intervals),
+            "packets_late": int((intervals > 1.1 * period_ms).sum()),
+            "packet_gap_events_late": gap_events(packet_times, 1.5 * self.period),
+            # the same at 125 Hz's fixed bounds, which bench.safety and its tests read
             "packets_late_over_8_8ms": int((intervals > 8.8).sum()),
             "packet_gap_events_over_12ms": gap_events(packet_times, 0.012),
             "response_ms": _percentiles(np.array(response) * 1000.0),
@@ -393,6 +424,10 @@ class UR5Emulator:
                 return "Cannot unlock protective stop: the robot is still moving"
             if cmd == "close safety popup":
                 return "closing safety popup"
+            if cmd == "polyscopeversion":
+                return f"URSoftware {self._software()} (Jan 01 2024)"
+            if cmd == "get robot model":
+                return "UR5"
             if cmd == "robotmode":
                 return f"Robotmode: {RobotMode(self._robot_mode(self.arm.state())).name}"
             if cmd == "safetymode":
@@ -434,6 +469,11 @@ class UR5Emulator:
         except ValueError as exc:
             return f"emulator: {exc}"
         return "ok"
+
+    def _software(self) -> str:
+        """The full version PolyScope prints: major.minor.bugfix.build."""
+        parts = (*self.version, 0, 0)[:4] if len(self.version) < 4 else self.version
+        return format_version(tuple(parts))
 
     # ------------------------------------------------------------------ realtime server
     def _robot_mode(self, state: ArmState) -> int:
@@ -546,11 +586,11 @@ class UR5Emulator:
             joint = int(np.flatnonzero(outward)[0])
             self._pstop_locked(f"joint {joint} at {q[joint]:.4f} rad beyond its limit")
 
-    def _packet(self, state: ArmState) -> bytes:
+    def _packet(self, state: ArmState, time_s: float) -> bytes:
         robot_mode = self._robot_mode(state)
         running = robot_mode == RobotMode.RUNNING
         values = {
-            "time": state.time,
+            "time": time_s,
             "q_target": state.q_target,
             "qd_target": state.qd_target,
             "qdd_target": state.qdd_target,
@@ -570,7 +610,9 @@ class UR5Emulator:
         }
         if self.layout.size >= 1060:
             values["program_state"] = 1.0
-        return build_packet(self.layout.size, values)
+        if self.layout.size >= 1116:  # safety status: the safety mode's number, or more
+            values["safety_status"] = float(state.safety_mode)
+        return build_packet(self.layout.size, values, self.packet_size)
 
     def _tick_loop(self) -> None:
         from ppor.clock import set_realtime_priority
@@ -579,8 +621,9 @@ class UR5Emulator:
         # GIL of an in-process emulator's neighbours.
         log.info("ur5 emulator tick thread: %s", set_realtime_priority(self.config.rt_priority))
         next_at = time.monotonic()
+        sub = 0  # packets sent since the arm's last tick
         while not self._stop.is_set():
-            next_at += TICK
+            next_at += self.period
             delay = next_at - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
@@ -589,11 +632,13 @@ class UR5Emulator:
                 next_at = time.monotonic()
             now = time.monotonic()
             with self._arm_lock:
-                state = self.arm.tick()
-                self._controller_checks(state, now)
+                if sub == 0:
+                    state = self.arm.tick()
+                    self._controller_checks(state, now)
+                    self.monitor.observe(self.arm.state(), now)
                 state = self.arm.state()
-                self.monitor.observe(state, now)
-                packet = self._packet(state)
+                packet = self._packet(state, state.time + sub * self.period)
+            sub = (sub + 1) % self._per_tick
             self.ticks += 1
             self._stream(packet, state.safety_mode, now)
 
@@ -604,7 +649,7 @@ class UR5Emulator:
             self.resume_streaming()
         if self._inject_garbage is not None:
             garbage = bytearray(self._rng.integers(0, 256, self._inject_garbage, dtype=np.uint8))
-            while int.from_bytes(garbage[:4], "big", signed=True) in LAYOUTS:
+            while layout_for_size(int.from_bytes(garbage[:4], "big", signed=True)) is not None:
                 garbage[0] ^= 0x55
             packet = bytes(garbage) + packet
             self._inject_garbage = None

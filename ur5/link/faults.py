@@ -10,7 +10,8 @@ import enum
 from dataclasses import dataclass
 
 from ppor.errors import PporError
-from ppor.ur5.link.packets import layout_for_firmware
+from ppor.ur5.link.packets import layout_for_version
+from ppor.ur5.link.versions import CB3_PERIOD, Version, format_version, parse_version
 
 __all__ = [
     "SAFETY_NAMES",
@@ -19,7 +20,10 @@ __all__ = [
     "LinkConfig",
     "LinkError",
     "LinkStats",
+    "STATE_SOURCES",
 ]
+
+STATE_SOURCES = ("realtime", "rtde", "auto")
 
 SAFETY_NAMES = {
     0: "none",
@@ -79,14 +83,20 @@ class FaultEvent:
 
 @dataclass
 class LinkConfig:
-    """Where the controller is and how strict the link is (seconds, rad/s^2)."""
+    """Where the controller is and how strict the link is (seconds, rad/s^2).
+
+    ``stale_limit`` is stated for a 125 Hz stream and scales with the stream's period (12.5
+    packets either way): a 500 Hz stream is stale after 25 ms. ``command_period`` is the
+    control tick: one command per period, whatever the stream's rate (SenseAct's 125 Hz).
+    """
 
     host: str = "127.0.0.1"
     port: int = 30003
     dashboard_port: int = 29999
-    firmware: float | None = None  # None: detect the layout from the first packet
+    # None: detect the layout from the first packet; else a version string or tuple
+    firmware: str | Version | None = None
     speedj_timeout: float = 0.5  # an action older than this is answered with stopj
-    stale_limit: float = 0.1  # no packet for this long is a stale-stream fault
+    stale_limit: float = 0.1  # no packet for this long (at 125 Hz) is a stale-stream fault
     reconnect_after: float = 1.0  # a stream silent this long is dropped and reconnected
     connect_timeout: float = 1.0
     reconnect_delay: float = 0.1
@@ -97,11 +107,32 @@ class LinkConfig:
     unlock_delay: float = 2.0
     max_stops: int = 10
     stop_window: float = 600.0
+    command_period: float = CB3_PERIOD  # one command per control tick (125 Hz)
+    state: str = "realtime"  # where states come from: realtime (30003), rtde (30004), auto
+    rtde_port: int = 30004
+
+    def __post_init__(self) -> None:
+        if self.firmware is not None:
+            self.firmware = parse_version(self.firmware)
+        if self.state not in STATE_SOURCES:
+            raise LinkError(f"unknown state source {self.state!r} ({', '.join(STATE_SOURCES)})")
+        if not 0.001 <= self.command_period <= 0.1:
+            raise LinkError(f"command period {self.command_period} s is outside 1-100 ms")
+
+    @property
+    def version(self) -> Version | None:
+        return None if self.firmware is None else parse_version(self.firmware)
 
     def expected_size(self) -> int | None:
-        if self.firmware is None:
+        version = self.version
+        if version is None:
             return None
-        return layout_for_firmware(self.firmware).size
+        layout = layout_for_version(version)
+        return None if layout is None else layout.size
+
+    def firmware_label(self) -> str | None:
+        version = self.version
+        return None if version is None else format_version(version)
 
 
 @dataclass
@@ -116,3 +147,4 @@ class LinkStats:
     refused: int = 0
     unlocks: int = 0
     packet_size: int | None = None
+    stream_period: float | None = None  # s between state packets, from controller time

@@ -1,8 +1,23 @@
 """UR realtime-interface (port 30003) state packets: layouts, parser, builder and stream framer.
 
-The controller streams one packet every 8 ms. Every packet starts with a big-endian int32
-``message_size``; every other field is a big-endian float64 (or an array of them). The size
-tells the firmware layout apart (1044 for 3.0-3.1, 1060 for 3.2-3.4, 1108 for 3.5+).
+The controller streams one packet per period (8 ms on a CB3, 2 ms on an e-series). Every
+packet starts with a big-endian int32 ``message_size``; every other field is a big-endian
+float64 (or an array of them). The size tells the layout apart:
+
+=========================  =====  ============================================
+software                   bytes  added at the end
+=========================  =====  ============================================
+3.0-3.1                    1044
+3.2-3.4                    1060   digital_outputs, program_state
+3.5-3.9                    1108   elbow_position (3), elbow_velocity (3)
+3.10-3.15, 5.4-5.9         1116   safety_status
+5.10 and later             1196   payload_mass, payload_cog (3), payload_inertia (6)
+=========================  =====  ============================================
+
+The 1196-byte size is the sum of the fields UR's "RealTime 5.10" page lists; no controller
+was measured here. A packet longer than 1116 bytes of a size not in the table comes from a
+newer software version: its first 1116 bytes (the prefix every newer layout shares) are
+parsed and the size is logged once. 5.0-5.3 are absent: no source settles their size.
 
 TCP is a byte stream, so the framer cuts packets by ``message_size``: a short read waits for
 more bytes (it never pads), coalesced packets are split, and an unknown size is an error,
@@ -11,6 +26,7 @@ because a misframed stream cannot be trusted to steer an arm.
 
 from __future__ import annotations
 
+import logging
 import math
 import struct
 from collections.abc import Mapping
@@ -20,12 +36,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ppor.errors import PporError
+from ppor.ur5.link.versions import Version, format_version, parse_version
 
 __all__ = [
     "LAYOUTS",
     "FIELDS_1044",
     "FIELDS_1060",
     "FIELDS_1108",
+    "FIELDS_1116",
+    "FIELDS_1196",
+    "MAX_PACKET",
     "FieldSpec",
     "Layout",
     "PacketError",
@@ -33,9 +53,13 @@ __all__ = [
     "RealtimeState",
     "build_packet",
     "layout_for_firmware",
+    "layout_for_size",
+    "layout_for_version",
     "parse_packet",
     "state_to_bytes",
 ]
+
+log = logging.getLogger(__name__)
 
 
 class PacketError(PporError):
@@ -100,11 +124,19 @@ FIELDS_1108: tuple[FieldSpec, ...] = FIELDS_1060 + (
     FieldSpec("elbow_position", 1060, 3),
     FieldSpec("elbow_velocity", 1084, 3),
 )
+# ur_modern_driver PR #334 ("update for SW 3.10 and 5.4"); UR's RealTime 5.9 page.
+FIELDS_1116: tuple[FieldSpec, ...] = FIELDS_1108 + (FieldSpec("safety_status", 1108),)
+# UR's RealTime 5.10 page lists these three after safety_status, with no gap.
+FIELDS_1196: tuple[FieldSpec, ...] = FIELDS_1116 + (
+    FieldSpec("payload_mass", 1116),
+    FieldSpec("payload_cog", 1124, 3),
+    FieldSpec("payload_inertia", 1148, 6),
+)
 
 
 @dataclass(frozen=True)
 class Layout:
-    """A firmware's packet layout: its total size and its field table."""
+    """A software range's packet layout: its total size and its field table."""
 
     size: int
     firmware: str
@@ -123,22 +155,63 @@ class Layout:
 LAYOUTS: dict[int, Layout] = {
     1044: Layout(1044, "3.0-3.1", FIELDS_1044),
     1060: Layout(1060, "3.2-3.4", FIELDS_1060),
-    1108: Layout(1108, ">=3.5", FIELDS_1108),
+    1108: Layout(1108, "3.5-3.9", FIELDS_1108),
+    1116: Layout(1116, "3.10-3.15, 5.4-5.9", FIELDS_1116),
+    1196: Layout(1196, "5.10+", FIELDS_1196),
 }
+# The prefix a longer packet of an unknown newer layout is read by: the last size that two
+# independent sources agree on.
+_PREFIX = LAYOUTS[1116]
+MAX_PACKET = 4096  # a message_size above this is garbage, not a newer layout
 _HEADER = struct.Struct(">i")
 # Packets are read as a single big-endian float64 array after the 4-byte header.
 _F8 = np.dtype(">f8")
 
 
-def layout_for_firmware(firmware: float) -> Layout:
-    """The layout a controller of this software version streams (3.0 or newer only)."""
-    if firmware >= 3.5:
-        return LAYOUTS[1108]
-    if firmware >= 3.2:
-        return LAYOUTS[1060]
-    if firmware >= 3.0:
-        return LAYOUTS[1044]
-    raise PacketError(f"firmware {firmware} is older than 3.0; its realtime layout is unsupported")
+def layout_for_size(size: int) -> Layout | None:
+    """The layout a packet of ``size`` bytes is parsed by: its own, the shared prefix for a
+    longer packet of a newer version, or None for a size no controller sends."""
+    layout = LAYOUTS.get(size)
+    if layout is not None:
+        return layout
+    if _PREFIX.size < size <= MAX_PACKET and (size - 4) % 8 == 0:
+        return _PREFIX
+    return None
+
+
+def layout_for_version(version: str | Version) -> Layout | None:
+    """The layout this software version streams; None where no source settles it (5.0-5.3,
+    and versions after 5.x), so the first packet's size must tell."""
+    major, minor = parse_version(version)[:2]
+    if major < 3:
+        raise PacketError(
+            f"software {format_version((major, minor))} is older than 3.0; "
+            "its realtime layout is unsupported"
+        )
+    if major == 3:
+        if minor >= 10:
+            return LAYOUTS[1116]
+        if minor >= 5:
+            return LAYOUTS[1108]
+        return LAYOUTS[1060] if minor >= 2 else LAYOUTS[1044]
+    if major == 5:
+        if minor >= 10:
+            return LAYOUTS[1196]
+        return LAYOUTS[1116] if minor >= 4 else None
+    return None
+
+
+def layout_for_firmware(firmware: str | Version) -> Layout:
+    """Like :func:`layout_for_version`, but a version without a settled layout is an error
+    (the emulator must stream something definite)."""
+    layout = layout_for_version(firmware)
+    if layout is None:
+        name = format_version(parse_version(firmware))
+        raise PacketError(
+            f"no source settles the realtime packet of software {name}"
+            " (known: 3.0-3.15, 5.4 and later)"
+        )
+    return layout
 
 
 def _ro(values: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -185,10 +258,20 @@ class RealtimeState:
     program_state: float | None = None
     elbow_position: NDArray[np.float64] | None = None
     elbow_velocity: NDArray[np.float64] | None = None
+    safety_status: int | None = None
+    payload_mass: float | None = None
+    payload_cog: NDArray[np.float64] | None = None
+    payload_inertia: NDArray[np.float64] | None = None
 
 
 _STATE_FIELDS = {f.name for f in fields(RealtimeState)}
-_INT_FIELDS = {"digital_input_bits", "robot_mode", "safety_mode", "digital_outputs"}
+_INT_FIELDS = {
+    "digital_input_bits",
+    "robot_mode",
+    "safety_mode",
+    "digital_outputs",
+    "safety_status",
+}
 # Values that must be finite for the packet to steer anything. Together with the integer
 # and range checks below they catch a misframed packet, whose fields are shifted bytes.
 _FINITE_FIELDS = ("time", "q_actual", "qd_actual", "q_target", "qd_target", "tool_vector_actual")
@@ -201,16 +284,19 @@ def _as_int(name: str, value: float) -> int:
 
 
 def parse_packet(data: bytes | bytearray | memoryview) -> RealtimeState:
-    """Parse one whole packet; raise PacketError on any size mismatch or nonsense value."""
+    """Parse one whole packet; raise PacketError on any size mismatch or nonsense value.
+
+    A longer packet of a newer software version is parsed by its known prefix."""
     if len(data) < 4:
         raise PacketError(f"packet of {len(data)} bytes has no message_size header")
     (size,) = _HEADER.unpack_from(data, 0)
-    layout = LAYOUTS.get(size)
+    layout = layout_for_size(size)
     if layout is None:
         raise PacketError(f"unknown realtime packet size {size} (known: {sorted(LAYOUTS)})")
     if len(data) != size:
         raise PacketError(f"packet says message_size {size} but holds {len(data)} bytes")
-    flat = np.frombuffer(data, dtype=_F8, offset=4).astype(np.float64)
+    flat = np.frombuffer(data, dtype=_F8, count=(layout.size - 4) // 8, offset=4)
+    flat = flat.astype(np.float64)
     values: dict[str, object] = {"message_size": size}
     for spec in layout.fields:
         if spec.name not in _STATE_FIELDS:
@@ -228,23 +314,30 @@ def parse_packet(data: bytes | bytearray | memoryview) -> RealtimeState:
         raise PacketError(f"robot_mode {values['robot_mode']} is out of range")
     if not 1 <= values["safety_mode"] <= 11:  # type: ignore[operator]
         raise PacketError(f"safety_mode {values['safety_mode']} is out of range")
+    status = values.get("safety_status")
+    if status is not None and not 0 <= status <= 13:  # type: ignore[operator]
+        raise PacketError(f"safety_status {status} is out of range")
     modes = np.asarray(values["joint_modes"])
     if not np.all((modes >= 236) & (modes <= 255) & (modes == np.round(modes))):
         raise PacketError(f"joint_modes {modes} are not UR joint modes (236-255)")
     return RealtimeState(**values)  # type: ignore[arg-type]
 
 
-def build_packet(size: int, values: Mapping[str, ArrayLike]) -> bytes:
+def build_packet(size: int, values: Mapping[str, ArrayLike], total: int | None = None) -> bytes:
     """Pack field values into a packet of the given layout; absent fields are zero.
 
-    Used by the emulator. Unknown names and wrong lengths are errors, so a typo cannot
-    silently stream zeros.
+    ``total`` (longer than ``size``) pads with zeros to stand in for a newer version's longer
+    packet. Used by the emulator. Unknown names and wrong lengths are errors, so a typo
+    cannot silently stream zeros.
     """
     layout = LAYOUTS.get(size)
     if layout is None:
         raise PacketError(f"unknown realtime packet size {size} (known: {sorted(LAYOUTS)})")
+    total = size if total is None else total
+    if total < size or (total - 4) % 8:
+        raise PacketError(f"a {size}-byte layout cannot fill a {total}-byte packet")
     by_name = {spec.name: spec for spec in layout.fields}
-    flat = np.zeros((size - 4) // 8, dtype=_F8)
+    flat = np.zeros((total - 4) // 8, dtype=_F8)
     for name, value in values.items():
         if name == "message_size" or value is None:
             continue
@@ -256,41 +349,75 @@ def build_packet(size: int, values: Mapping[str, ArrayLike]) -> bytes:
             raise PacketError(f"field {name!r} needs {spec.count} values, got {arr.size}")
         start = (spec.offset - 4) // 8
         flat[start : start + spec.count] = arr
-    return _HEADER.pack(size) + flat.tobytes()
+    return _HEADER.pack(total) + flat.tobytes()
 
 
 def state_to_bytes(state: RealtimeState) -> bytes:
-    """Pack a RealtimeState back into wire bytes in its own layout."""
-    values = {f.name: getattr(state, f.name) for f in fields(state) if f.name != "message_size"}
-    if state.message_size != 1108:
-        values.pop("elbow_position", None)
-        values.pop("elbow_velocity", None)
-    if state.message_size == 1044:
-        values.pop("digital_outputs", None)
-        values.pop("program_state", None)
-    return build_packet(state.message_size, values)
+    """Pack a RealtimeState back into wire bytes in its own layout (a longer packet's
+    unknown tail comes back as zeros)."""
+    layout = layout_for_size(state.message_size)
+    if layout is None:
+        raise PacketError(f"unknown realtime packet size {state.message_size}")
+    known = {spec.name for spec in layout.fields}
+    values = {f.name: getattr(state, f.name) for f in fields(state) if f.name in known}
+    return build_packet(layout.size, values, state.message_size)
+
+
+_LOGGED_SIZES: set[int] = set()
+
+
+def _note_longer(size: int) -> None:
+    """Say once per process that a packet is longer than every layout known here."""
+    if size not in _LOGGED_SIZES:
+        _LOGGED_SIZES.add(size)
+        log.warning(
+            "ur5: the controller sends %d-byte realtime packets, longer than any layout known "
+            "here; reading their first %d bytes (a newer software version?)",
+            size,
+            _PREFIX.size,
+        )
 
 
 class PacketFramer:
     """Cut a TCP byte stream into whole packets by ``message_size``.
 
-    The first packet fixes the layout (or ``expected_size`` does); a later packet of another
-    size, or an unknown size, raises PacketError and the framer refuses further bytes: once
-    misframed, the only safe recovery is a new connection.
+    The first packet fixes the size (or ``expected_size`` does, the layout of the configured
+    ``firmware``); a later packet of another size, or an unknown size, raises PacketError and
+    the framer refuses further bytes: once misframed, the only safe recovery is a new
+    connection. A configured size accepts a longer packet of a size no layout has (a newer
+    minor version), never another known layout's size.
     """
 
-    def __init__(self, expected_size: int | None = None) -> None:
+    def __init__(self, expected_size: int | None = None, firmware: str | None = None) -> None:
         if expected_size is not None and expected_size not in LAYOUTS:
             raise PacketError(f"unknown realtime packet size {expected_size}")
         self._buf = bytearray()
-        self.size: int | None = expected_size
-        self._configured = expected_size is not None
+        self.size: int | None = None
+        self.expected = expected_size
+        self.firmware = firmware
         self.failed: str | None = None
 
     @property
     def buffered(self) -> int:
         """Bytes held that do not yet make a whole packet."""
         return len(self._buf)
+
+    def _accept(self, size: int) -> None:
+        """Check the first packet's size against the configuration; lock it."""
+        if layout_for_size(size) is None:
+            self._fail(f"unknown realtime packet size {size} (known: {sorted(LAYOUTS)})")
+        expected = self.expected
+        if expected is not None and size != expected:
+            newer = size not in LAYOUTS and size > expected
+            if not newer:
+                what = f"firmware {self.firmware}" if self.firmware else "firmware"
+                self._fail(
+                    f"controller sends {size}-byte packets, but {what} with {expected}-byte"
+                    " packets was configured"
+                )
+        if size not in LAYOUTS:
+            _note_longer(size)
+        self.size = size
 
     def feed(self, data: bytes | bytearray | memoryview) -> list[bytes]:
         """Add received bytes; return the whole packets they complete, oldest first."""
@@ -300,16 +427,9 @@ class PacketFramer:
         out: list[bytes] = []
         while len(self._buf) >= 4:
             (size,) = _HEADER.unpack_from(self._buf, 0)
-            if size not in LAYOUTS:
-                self._fail(f"unknown realtime packet size {size} (known: {sorted(LAYOUTS)})")
             if self.size is None:
-                self.size = size
+                self._accept(size)
             elif size != self.size:
-                if self._configured:
-                    self._fail(
-                        f"controller sends {size}-byte packets, but firmware with {self.size}-byte"
-                        " packets was configured"
-                    )
                 self._fail(f"packet size changed from {self.size} to {size} mid-stream")
             if len(self._buf) < size:
                 break
