@@ -1,7 +1,10 @@
 """``ppor bench recompute``: the full recompute of ρ, λ'-returns and V-trace over R.
 
 The paper names this recompute as its main computational cost; it runs once per iteration
-over every transition in the buffer.
+over every transition in the buffer. Its floor is the two networks alone: the policy's and
+the value's tanh MLPs over the same rows as bare ``nn.Sequential`` calls in raw torch, timed
+in the same repetitions, alternately, so that the ratio of the two (the figure to read, goal
+≤ 1.3) is measured under the same load.
 """
 
 from __future__ import annotations
@@ -53,12 +56,33 @@ def command(
         r.value_sampler()
         return t1 - t0, time.perf_counter() - t1
 
+    x = torch.from_numpy(flat.obs)
+
+    def one_floor() -> float:
+        """The two bare MLPs over the buffer's rows (no normaliser, log-prob or copies)."""
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            agent.pi.mean_net(x)
+            agent.v.net(x)
+        return time.perf_counter() - t0
+
     one_recompute()  # warm-up
+    one_floor()
     # The parts are timed inside the same repetitions as the total, so neither median can
-    # exceed the total's (medians of separate runs could).
-    parts = np.array([one_recompute() for _ in range(repeats)])
-    t_nets, t_maths = (float(np.median(parts[:, i])) for i in range(2))
-    full = float(np.median(parts.sum(axis=1)))
+    # exceed the total's (medians of separate runs could); the floor alternates with them.
+    parts, floors = [], []
+    for i in range(repeats):
+        if i % 2:
+            floors.append(one_floor())
+            parts.append(one_recompute())
+        else:
+            parts.append(one_recompute())
+            floors.append(one_floor())
+    parts_a, floors_a = np.array(parts), np.array(floors)
+    t_nets, t_maths = (float(np.median(parts_a[:, i])) for i in range(2))
+    full = float(np.median(parts_a.sum(axis=1)))
+    floor = float(np.median(floors_a))
+    floor_ratio = float(np.median(parts_a.sum(axis=1) / floors_a))
     payload = {
         "bench": "recompute",
         "size": size,
@@ -68,6 +92,8 @@ def command(
         "median_ms": 1e3 * full,
         "networks_median_ms": 1e3 * t_nets,
         "maths_median_ms": 1e3 * t_maths,
+        "floor_ms": 1e3 * floor,
+        "floor_ratio": floor_ratio,
     }
     rows = [
         ("transitions", f"{size:,}"),
@@ -75,6 +101,8 @@ def command(
         ("full recompute, median", f"{1e3 * full:.2f} ms"),
         ("  networks (log π, V)", f"{1e3 * t_nets:.2f} ms"),
         ("  maths (ρ, λ', V-trace, IR)", f"{1e3 * t_maths:.2f} ms"),
+        ("floor: two bare MLPs, median", f"{1e3 * floor:.2f} ms"),
+        ("ratio recompute / floor (goal ≤ 1.3)", f"{floor_ratio:.2f}"),
         ("repeats / threads", f"{repeats} / {threads}"),
     ]
     report("recompute", rows, payload, json_out)
