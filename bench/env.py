@@ -23,8 +23,35 @@ from ppor.errors import PporError
 ENVS = ("ur5-sim",)
 
 
+FLOOR_GOAL = 0.35  # issue 20: the env step at >= 35 % of its physics floor
+BLOCKS = 20
+
+
+def physics_floor(steps: int) -> float:
+    """Seconds for ``steps`` env steps of bare physics: ``mj_step`` on ppor's own arm model,
+    as many physics steps as the env makes (5 ticks x 2 substeps), nothing else."""
+    import mujoco
+
+    from ppor.ur5.sim.arm import SUBSTEPS
+    from ppor.ur5.sim.model import load_model
+    from ppor.ur5.sim.reacher import TICKS_PER_STEP
+
+    model = load_model()
+    data = mujoco.MjData(model)
+    data.qvel[:] = 0.1  # a moving arm, as the env's
+    step, n = mujoco.mj_step, steps * TICKS_PER_STEP * SUBSTEPS
+    t0 = time.perf_counter()
+    for _ in range(n):
+        step(model, data)
+    return time.perf_counter() - t0
+
+
 def bench_fast(cycles: int, seed: int) -> dict[str, Any]:
-    """Env steps per second on one core, and the cost of a reset."""
+    """Env steps per second on one core, the physics floor beside it, and a reset's cost.
+
+    The env and the floor alternate in ``BLOCKS`` blocks, so a slow stretch of a shared
+    machine slows both; the figures are the blocks' medians.
+    """
     from ppor.ur5.sim.reacher import make_ur5_reacher
 
     env = make_ur5_reacher(seed=seed, clock="fast")
@@ -33,27 +60,40 @@ def bench_fast(cycles: int, seed: int) -> dict[str, Any]:
     t0 = time.perf_counter()
     env.reset()
     reset_times.append(time.perf_counter() - t0)
-    step_time = 0.0
-    for i in range(cycles):
-        t0 = time.perf_counter()
-        _, _, _, truncated, _ = env.step(actions[i])
-        step_time += time.perf_counter() - t0
-        if truncated:
+    bounds = np.linspace(0, cycles, min(BLOCKS, cycles) + 1).astype(int)
+    rates, floors, step_time = [], [], 0.0
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        floors.append((hi - lo) / physics_floor(hi - lo))
+        block = 0.0
+        for i in range(lo, hi):
             t0 = time.perf_counter()
-            env.reset()
-            reset_times.append(time.perf_counter() - t0)
+            _, _, _, truncated, _ = env.step(actions[i])
+            block += time.perf_counter() - t0
+            if truncated:
+                t0 = time.perf_counter()
+                env.reset()
+                reset_times.append(time.perf_counter() - t0)
+        rates.append((hi - lo) / block)
+        step_time += block
     env.close()
+    arm = env.unwrapped.arm
     reset_ticks = env.unwrapped.last_reset_ticks
+    ratios = [r / f for r, f in zip(rates, floors, strict=True)]
     return {
         "env": "ur5-sim",
         "mode": "fast",
         "cycles": cycles,
-        "steps_per_s": cycles / step_time,
+        "steps_per_s": float(np.median(rates)),
+        "physics_floor_steps_per_s": float(np.median(floors)),
+        "floor_ratio": float(np.median(ratios)),
+        "floor_ratio_goal": FLOOR_GOAL,
         "step_us_mean": step_time / cycles * 1e6,
         "resets": len(reset_times),
         "reset_ms_mean": float(np.mean(reset_times)) * 1e3,
         "reset_ticks": reset_ticks,
         "reset_sim_s": reset_ticks * 0.008,
+        "arm_playback_ticks": getattr(arm, "playback_ticks", 0),
+        "arm_physics_ticks": getattr(arm, "physics_ticks", 0),
     }
 
 

@@ -220,3 +220,67 @@ def test_advance_equals_ticks_and_runs_repeat_exactly() -> None:
     for field in ("q_actual", "qd_actual", "q_target", "tool_vector_actual"):
         assert np.array_equal(getattr(a, field), getattr(b, field))
         assert np.array_equal(getattr(a, field), getattr(c, field))
+
+
+def _speedj_sequence(arm: SimulatedArm, seed: int, hard: bool) -> list[ArmState]:
+    """Random speedj commands held 1 to 20 steps; ``hard``: fast, at up to 40 rad/s^2, so
+    joints reach their torque limits."""
+    rng = np.random.default_rng(seed)
+    states = []
+    for _ in range(60):
+        if hard:
+            arm.speedj(rng.uniform(-3.0, 3.0, 6), float(rng.choice([1.4, 10.0, 40.0])), 0.008)
+        else:
+            qd = 0.3 * rng.choice([-1.0, -0.5, 0.0, 0.5, 1.0], size=6)
+            arm.speedj(qd, float(rng.choice([0.5, 1.4, 3.0])), 0.008)
+        states += _run(arm, 5 * int(rng.integers(1, 21)) * TICK)
+    return states
+
+
+def test_the_playback_is_the_physics_to_rounding() -> None:
+    """Within the torque limits the physics step lands on the reference, so playing the
+    reference back gives the physics' q_actual and qd_actual, with no physics step run."""
+    played, physics = SimulatedArm(), SimulatedArm(playback=False)
+    a, b = _speedj_sequence(played, 5, hard=False), _speedj_sequence(physics, 5, hard=False)
+    assert played.physics_ticks == 0 and physics.playback_ticks < 5
+    assert max(np.abs(x.q_actual - y.q_actual).max() for x, y in zip(a, b, strict=True)) < 1e-12
+    assert max(np.abs(x.qd_actual - y.qd_actual).max() for x, y in zip(a, b, strict=True)) < 1e-10
+
+
+def test_a_tick_at_a_torque_limit_is_the_physics() -> None:
+    """A tick whose feed-forward would reach a limit runs the servo physics, and the arm
+    plays back again once it is back on its reference: the same motion as physics alone."""
+    played, physics = SimulatedArm(), SimulatedArm(playback=False)
+    a, b = _speedj_sequence(played, 6, hard=True), _speedj_sequence(physics, 6, hard=True)
+    assert played.physics_ticks > 0 and played.playback_ticks > played.physics_ticks
+    lag = max(np.abs(s.q_actual - s.q_target).max() for s in b)
+    assert lag > 1e-3  # the limits were reached: the arm fell behind its target
+    assert max(np.abs(x.q_actual - y.q_actual).max() for x, y in zip(a, b, strict=True)) < 1e-8
+    assert max(np.abs(x.qd_actual - y.qd_actual).max() for x, y in zip(a, b, strict=True)) < 1e-6
+
+
+def test_a_run_of_ticks_is_tick_by_tick_through_every_mode() -> None:
+    """advance(n) plays back runs of ticks at once; each command, a stop coming to rest, a
+    movej from far away and a torque limit on the way give the same numbers bit for bit."""
+
+    def run(use_advance: bool) -> tuple[list[ArmState], SimulatedArm]:
+        arm = SimulatedArm(seed=4)
+        step = arm.advance if use_advance else (lambda n: _run(arm, n * TICK)[-1])
+        rng = np.random.default_rng(1)
+        out = []
+        for _ in range(7):  # the sixth command reaches a torque limit
+            arm.speedj(rng.uniform(-3.0, 3.0, 6), float(rng.choice([1.4, 10.0, 40.0])), 0.008)
+            out.append(step(5 * int(rng.integers(1, 21))))
+        arm.stopj(2.0)
+        out.append(step(163))
+        arm.movej(UR5_DEFAULT.q_ref, a=1.4, v=1.05, t=2.0)
+        out.append(step(299))
+        out.append(step(370))
+        return out, arm
+
+    (a, arm), (b, _) = run(True), run(False)
+    assert arm.physics_ticks > 0 and arm.playback_ticks > arm.physics_ticks
+    for x, y in zip(a, b, strict=True):
+        for field in ("time", "q_actual", "qd_actual", "q_target", "qd_target", "qdd_target"):
+            assert np.array_equal(getattr(x, field), getattr(y, field)), field
+    assert np.array_equal(a[-1].q_target, UR5_DEFAULT.q_ref) and not a[-1].qd_actual.any()
