@@ -41,7 +41,7 @@ def versus_sb3(
     theirs = float(np.median(sb3_s))
     payload.update({"sb3_train_median_s": theirs, "ratio_ours_over_sb3": ours_s / theirs})
     rows += [(label, f"{theirs * 1e3:.{digits}f} ms"),
-             ("ratio ours / SB3 (target ≤ 0.7)", f"{ours_s / theirs:.3f}")]  # fmt: skip
+             ("ratio ours / SB3 (goal ≤ 0.5)", f"{ours_s / theirs:.3f}")]  # fmt: skip
 
 
 def _sb3_trainer(batch, epochs: int, minibatch: int, seed: int):

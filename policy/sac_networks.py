@@ -111,10 +111,12 @@ class TwinQ(nn.Module):
         h = x.expand(self.n, *x.shape)  # a view: every critic reads the same rows
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
-            h = torch.baddbmm(b, h, w)
             if i < last:
-                h = torch.relu_(h)
-        return h.squeeze(-1)
+                h = torch.relu_(torch.baddbmm(b, h, w))
+        # The one-output layer as a product and a row sum: a batched matmul with one output
+        # column (and its backward's outer products) takes torch's slow small-matrix path,
+        # 5-15x the time of these element-wise kernels at batch 256.
+        return (h * w.transpose(1, 2)).sum(-1) + b.squeeze(-1)
 
 
 class SACAgent(nn.Module):
