@@ -34,6 +34,7 @@ def wait_for(predicate: Callable[[], bool], timeout: float, interval: float = 0.
 
 @contextlib.contextmanager
 def emulator(**options: Any) -> Iterator[UR5Emulator]:
+    options = {"rtde_port": 0, **options}
     emu = UR5Emulator(EmulatorConfig(port=0, dashboard_port=0, **options)).start()
     try:
         yield emu

@@ -24,6 +24,7 @@ def ur5_emulator(
         help="3.0-3.1: 1044 B, 3.2-3.4: 1060, 3.5-3.9: 1108, 3.10-3.15 and 5.4-5.9: 1116, "
         "5.10+: 1196; 5.x streams at 500 Hz.",
     ),
+    rtde_port: int = typer.Option(30004, "--rtde-port", help="RTDE port (0: any, -1: none)."),
     packet_extra: int = typer.Option(
         0, "--packet-extra", help="Zero bytes after the layout (a newer version's longer packet)."
     ),
@@ -42,7 +43,7 @@ def ur5_emulator(
         20, "--rt-priority", min=0, max=99, help="SCHED_FIFO priority of the state stream."
     ),
 ) -> None:
-    """Serve a MuJoCo UR5 as a UR controller (realtime + dashboard ports) until Ctrl-C.
+    """Serve a MuJoCo UR5 as a UR controller (realtime, RTDE and dashboard ports) until Ctrl-C.
 
     Faults can also be injected live: send `emulator drop|latency S|truncate|garbage|stall
     [S]|resume|pstop|estop|clear-estop|stats` lines to the dashboard port.
@@ -68,6 +69,7 @@ def ur5_emulator(
             seed=seed,
             rt_priority=rt_priority,
             packet_extra=packet_extra,
+            rtde_port=None if rtde_port < 0 else rtde_port,
         )
         emu = UR5Emulator(config)
     except (ValueError, OSError, PporError) as exc:
@@ -76,6 +78,7 @@ def ur5_emulator(
     ready = {
         "realtime_port": emu.port,
         "dashboard_port": emu.dashboard_port,
+        "rtde_port": emu.rtde_port,
         "firmware": format_version(emu.version),
         "packet_size": emu.packet_size,
         "stream_hz": round(1.0 / emu.period),

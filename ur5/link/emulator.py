@@ -30,6 +30,7 @@ import numpy as np
 
 from ppor.ur5.link.dashboard import DashboardServer
 from ppor.ur5.link.packets import build_packet, layout_for_firmware, layout_for_size
+from ppor.ur5.link.rtde_server import RtdeServer
 from ppor.ur5.link.urscript import MoveJ, SpeedJ, StopJ, URScriptError, parse_command
 from ppor.ur5.link.versions import (
     Version,
@@ -95,6 +96,7 @@ class EmulatorConfig:
     rt_priority: int = 20
     # bytes of zeros after the layout's fields: a newer minor version's longer packet
     packet_extra: int = 0
+    rtde_port: int | None = 30004  # 0: a free port; None: no RTDE server
 
     def __post_init__(self) -> None:
         self.firmware = parse_version(self.firmware)
@@ -181,6 +183,11 @@ class UR5Emulator:
             self.handle_dashboard, self.config.host, self.config.dashboard_port
         )
         self.dashboard_port = self._dashboard.port
+        self.rtde: RtdeServer | None = None
+        if self.config.rtde_port is not None:
+            rate = 1.0 / self.period
+            self.rtde = RtdeServer(self.config.host, self.config.rtde_port, self.version, rate)
+        self.rtde_port = None if self.rtde is None else self.rtde.port
         self._commands: deque[ReceivedCommand] = deque(maxlen=self.config.history)
         self._commands_cv = threading.Condition()
         self._packet_seq = 0
@@ -209,6 +216,8 @@ class UR5Emulator:
     # ------------------------------------------------------------------ lifecycle
     def start(self) -> UR5Emulator:
         self._dashboard.start()
+        if self.rtde is not None:
+            self.rtde.start()
         for thread in self._threads:
             thread.start()
         log.info(
@@ -227,6 +236,8 @@ class UR5Emulator:
         with contextlib.suppress(OSError):
             self._listener.close()
         self.drop_connections(record=False)
+        if self.rtde is not None:
+            self.rtde.close()
         self._dashboard.close()
         for thread in self._threads:
             if thread.is_alive():
@@ -255,6 +266,8 @@ class UR5Emulator:
                 client.sock.shutdown(socket.SHUT_RDWR)
             with contextlib.suppress(OSError):
                 client.sock.close()
+        if record and self.rtde is not None:
+            self.rtde.drop()
 
     def set_latency(self, seconds: float) -> None:
         """Delay every outgoing state packet by ``seconds``."""
@@ -568,6 +581,8 @@ class UR5Emulator:
         self._speed_active = False
         self.pstop_reasons.append(reason)
         log.warning("ur5 emulator: protective stop (%s)", reason)
+        if self.rtde is not None:  # a controller says so on its text channel too
+            self.rtde.text(f"protective stop: {reason}", level=3)
 
     def _controller_checks(self, state: ArmState, now: float) -> None:
         """The controller's own safety: starvation under speedj and joint limits."""
@@ -614,6 +629,35 @@ class UR5Emulator:
             values["safety_status"] = float(state.safety_mode)
         return build_packet(self.layout.size, values, self.packet_size)
 
+    def _rtde_values(self, state: ArmState, time_s: float) -> dict[str, object]:
+        """The RTDE outputs of this tick (registers and unlisted variables are zero)."""
+        robot_mode = self._robot_mode(state)
+        mode = int(state.safety_mode)
+        bits = {1: 0x1, 2: 0x2, 3: 0x4, 4: 0x8, 5: 0x10, 6: 0xA0, 7: 0xC0, 8: 0x100, 9: 0x200}
+        running = robot_mode == RobotMode.RUNNING
+        return {
+            "timestamp": time_s,
+            "target_q": state.q_target,
+            "target_qd": state.qd_target,
+            "target_qdd": state.qdd_target,
+            "actual_q": state.q_actual,
+            "actual_qd": state.qd_actual,
+            "actual_TCP_pose": state.tool_vector_actual,
+            "target_TCP_pose": state.tool_vector_target,
+            "robot_mode": robot_mode,
+            "joint_mode": [int(JOINT_MODE_RUNNING if running else JOINT_MODE_POWER_OFF)] * 6,
+            "safety_mode": mode,
+            "safety_status": mode,
+            "joint_temperatures": [30.0] * 6,
+            "speed_scaling": 1.0,
+            "target_speed_fraction": 1.0,
+            "actual_main_voltage": 48.0,
+            "actual_robot_voltage": 48.0 if self._powered else 0.0,
+            "runtime_state": 1,  # stopped: no program runs; URScript lines still move it
+            "robot_status_bits": 0x1 if self._powered else 0x0,
+            "safety_status_bits": bits.get(mode, 0),
+        }
+
     def _tick_loop(self) -> None:
         from ppor.clock import set_realtime_priority
 
@@ -637,25 +681,36 @@ class UR5Emulator:
                     self._controller_checks(state, now)
                     self.monitor.observe(self.arm.state(), now)
                 state = self.arm.state()
-                packet = self._packet(state, state.time + sub * self.period)
+                stamp = state.time + sub * self.period
+                packet = self._packet(state, stamp)
+                rtde = None
+                if self.rtde is not None and self.rtde.streaming:
+                    rtde = self._rtde_values(state, stamp)
             sub = (sub + 1) % self._per_tick
             self.ticks += 1
-            self._stream(packet, state.safety_mode, now)
+            self._stream(packet, state.safety_mode, now, rtde)
 
-    def _stream(self, packet: bytes, safety_mode: int, now: float) -> None:
+    def _stream(
+        self, packet: bytes, safety_mode: int, now: float, rtde: dict[str, object] | None
+    ) -> None:
         if not self._streaming:
             if self._stall_until is None or now < self._stall_until:
                 return
             self.resume_streaming()
+        prefix = b""
         if self._inject_garbage is not None:
             garbage = bytearray(self._rng.integers(0, 256, self._inject_garbage, dtype=np.uint8))
             while layout_for_size(int.from_bytes(garbage[:4], "big", signed=True)) is not None:
                 garbage[0] ^= 0x55
-            packet = bytes(garbage) + packet
+            garbage[2] = 0  # no RTDE message type either
+            prefix = bytes(garbage)
+            packet = prefix + packet
             self._inject_garbage = None
-        if self._inject_truncate is not None:
+        if self._inject_truncate is not None:  # the realtime stream only
             packet = packet[: self._inject_truncate]
             self._inject_truncate = None
+        if rtde is not None and self.rtde is not None:
+            self.rtde.publish(rtde, prefix)
         self._outbox.append((now + self._latency, packet, safety_mode))
         while self._outbox and self._outbox[0][0] <= now:
             _, data, mode = self._outbox.popleft()
