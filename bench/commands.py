@@ -77,6 +77,9 @@ def bench_ur5_link(
     floor_s: float = typer.Option(
         10.0, "--floor-s", min=0.0, help="First run the stall probe alone this long."
     ),
+    state: str = typer.Option(
+        "realtime", "--state", help="Where states come from: realtime (30003), rtde or auto."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON line."),
 ) -> None:
     """Run the communicator against a local emulator: command-stream gaps (each over 16 ms
@@ -93,6 +96,7 @@ def bench_ur5_link(
         gil_load=gil_load,
         rt_priority=rt_priority,
         train_load=load,
+        state=state,
     )
     result.update({f"machine_{k}": v for k, v in floor.items()})
     render(result, as_json)

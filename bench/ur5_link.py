@@ -53,23 +53,30 @@ def _firmware_text(firmware: str | tuple[int, ...] | float) -> str:
 
 @contextlib.contextmanager
 def local_emulator(
-    firmware: str | tuple[int, ...] | float, in_process: bool = False, limits: str = "physical"
+    firmware: str | tuple[int, ...] | float,
+    in_process: bool = False,
+    limits: str = "physical",
+    info: dict[str, Any] | None = None,
 ) -> Iterator[tuple[int, int]]:
     """A local emulator (``limits``: its joint-limit preset); yields (realtime port,
-    dashboard port)."""
+    dashboard port); ``info`` gets its ready line (the RTDE port, the packet size)."""
     firmware = _firmware_text(firmware)
+    info = {} if info is None else info
     if in_process:
         from ppor.ur5.link.emulator import EmulatorConfig, UR5Emulator
 
-        config = EmulatorConfig(port=0, dashboard_port=0, firmware=firmware, limits=limits)
+        config = EmulatorConfig(
+            port=0, dashboard_port=0, rtde_port=0, firmware=firmware, limits=limits
+        )
         emu = UR5Emulator(config).start()
+        info.update(rtde_port=emu.rtde_port, packet_size=emu.packet_size)
         try:
             yield emu.port, emu.dashboard_port
         finally:
             emu.close()
         return
     cmd = [sys.executable, "-m", "ppor.ur5.link.commands", "ur5-emulator"]
-    cmd += ["--port", "0", "--dashboard-port", "0", "--firmware", firmware]
+    cmd += ["--port", "0", "--dashboard-port", "0", "--rtde-port", "0", "--firmware", firmware]
     cmd += ["--joint-limits", limits]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     _as_controller(proc.pid)
@@ -79,7 +86,7 @@ def local_emulator(
         line = proc.stdout.readline() if ready else ""
         if not line:
             raise PporError("the ur5 emulator process did not start")
-        info = json.loads(line)
+        info.update(json.loads(line))
         yield int(info["realtime_port"]), int(info["dashboard_port"])
     finally:
         proc.send_signal(signal.SIGINT)
@@ -214,6 +221,7 @@ def run_ur5_link_bench(
     gil_load: bool = False,
     rt_priority: int = LINK_PRIORITY,
     train_load: bool = False,
+    state: str = "realtime",
 ) -> dict[str, Any]:
     """Run the measurement and return its figures (times in ms); ``train_load`` runs a real
     ``ppor train`` on the other core meanwhile."""
@@ -222,6 +230,7 @@ def run_ur5_link_bench(
     if comm not in COMMS:
         raise PporError(f"unknown --comm {comm!r} (choose from {', '.join(COMMS)})")
     started = time.monotonic()
+    info: dict[str, Any] = {}
     switch = sys.getswitchinterval()
     sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
     load = _GilLoad() if gil_load else contextlib.nullcontext()
@@ -233,13 +242,19 @@ def run_ur5_link_bench(
         with (
             training_load(other) if train_load else contextlib.nullcontext(),
             StallProbe(priority=max(1, rt_priority), cpu=other, watch_cpu=mine) as probe,
-            local_emulator(firmware, in_process) as (port, dash_port),
+            local_emulator(firmware, in_process, info=info) as (port, dash_port),
         ):
-            config = LinkConfig(port=port, dashboard_port=dash_port, unlock_delay=0.2)
+            config = LinkConfig(
+                port=port,
+                dashboard_port=dash_port,
+                unlock_delay=0.2,
+                state=state,
+                rtde_port=info.get("rtde_port") or 30004,
+            )
             link = _communicator(comm, config, rt_priority)
             try:
                 with load:
-                    result = _measure(link, dash_port, ticks)
+                    result = _measure(link, dash_port, ticks, state)
             finally:
                 link.close()
     finally:
@@ -259,32 +274,40 @@ def run_ur5_link_bench(
         "gil_load_per_s": round(load.rate, 1) if isinstance(load, _GilLoad) else None,
         "emulator": "in-process" if in_process else "subprocess",
         "firmware": firmware,
+        "state_source": state,
+        "packet_size": info.get("packet_size"),
         **result,
         "wall_s": round(time.monotonic() - started, 1),
     }
 
 
-def _measure(comm: Communicator, dash_port: int, ticks: int) -> dict[str, Any]:
-    """Stream ``ticks`` ticks with a new action every 40 ms, then inject the faults."""
+def _measure(
+    comm: Communicator, dash_port: int, ticks: int, state: str = "realtime"
+) -> dict[str, Any]:
+    """Stream ``ticks`` ticks with a new action every 40 ms, then inject the faults (garbage
+    for the malformed one under RTDE, which the emulator does not truncate)."""
     control = DashboardClient("127.0.0.1", dash_port)
     try:
         time.sleep(0.2)
         control.command("emulator reset-stats")
+        per_tick = max(1, round(0.008 / (comm.stats.stream_period or 0.008)))  # 4 at 500 Hz
         seq0, _, _ = comm.latest()
         seq, t0 = seq0, time.monotonic()
-        while seq - seq0 < ticks:
+        while seq - seq0 < ticks * per_tick:
             got = comm.wait_state(seq, 1.0)
             if got is None:
                 break
-            if (got[0] - seq0) // 5 != (seq - seq0) // 5:  # a new action every 40 ms
+            if (got[0] - seq0) // (5 * per_tick) != (seq - seq0) // (5 * per_tick):  # 40 ms
                 comm.speedj(_wave(time.monotonic() - t0))
             seq = got[0]
-        measured = seq - seq0
+        measured = (seq - seq0) // per_tick
         stream: dict[str, Any] = json.loads(control.command("emulator stats"))
         run_faults = comm.pop_faults()
         latency: dict[str, float | None] = {}
         controller: dict[str, float | None] = {}
         for command, name in FAULTS:
+            if command == "truncate" and state != "realtime":
+                command = "garbage"
             comm.recover(5.0)
             comm.speedj(_wave(0.5))
             time.sleep(0.1)
@@ -336,7 +359,12 @@ def render(result: dict[str, Any], as_json: bool) -> None:
         ("communicator", f"{result['comm']} ({result['link_scheduling']})"),
         ("GIL load in this process", load),
         ("ticks measured", str(result["ticks"])),
-        ("emulator", f"{result['emulator']}, firmware {result['firmware']}"),
+        (
+            "emulator",
+            f"{result['emulator']}, firmware {result['firmware']}, "
+            f"{result['packet_size']}-byte packets every {result['emulator_stream_period_ms']} ms",
+        ),
+        ("state source", result["state_source"]),
         ("commands received", str(result["commands"])),
         ("command gap p50 / p99 / max", _gap_row(result)),
         ("gaps > 16 ms", str(result["gaps_over_16ms"])),

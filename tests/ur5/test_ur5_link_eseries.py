@@ -13,7 +13,7 @@ from ur5_link_support import emulator, link, wait_for
 
 from ppor.ur5.link.arm import LinkArm
 from ppor.ur5.link.comm_process import ProcessCommunicator
-from ppor.ur5.link.communicator import FaultKind, LinkConfig, UR5Communicator
+from ppor.ur5.link.communicator import FaultKind, LinkConfig, LinkError, UR5Communicator
 from ppor.ur5.link.emulator import UR5Emulator
 from ppor.ur5.link.urscript import parse_command
 
@@ -101,10 +101,12 @@ def test_a_newer_minor_versions_longer_packet_is_read_by_its_prefix() -> None:
 
 @pytest.mark.parametrize("firmware", ["3.15", "5.12"])
 @pytest.mark.parametrize("comm_kind", ["thread", "process"])
-def test_faults_stop_the_arm_on_every_layout(firmware: str, comm_kind: str) -> None:
+@pytest.mark.parametrize("source", ["realtime", "rtde"])
+def test_faults_stop_the_arm_on_every_layout(firmware: str, comm_kind: str, source: str) -> None:
     """p-stop, a stall, garbage and a dropped socket, in turn, on one link."""
     with emulator(firmware=firmware) as emu:
         options = {"port": emu.port, "dashboard_port": emu.dashboard_port, **FAST}
+        options |= {"state": source, "rtde_port": emu.rtde_port}
         comm: UR5Communicator | ProcessCommunicator
         if comm_kind == "thread":
             comm = UR5Communicator(LinkConfig(**options)).start(wait=2.0)  # type: ignore[arg-type]
@@ -144,3 +146,53 @@ def test_faults_stop_the_arm_on_every_layout(firmware: str, comm_kind: str) -> N
             assert comm.fatal is None
         finally:
             comm.close()
+
+
+@pytest.mark.parametrize("firmware", ["3.15", "5.12"])
+def test_states_from_rtde_commands_on_30003(firmware: str) -> None:
+    with emulator(firmware=firmware) as emu:
+        config = LinkConfig(
+            port=emu.port, dashboard_port=emu.dashboard_port, state="rtde", rtde_port=emu.rtde_port
+        )
+        comm = UR5Communicator(config).start(wait=2.0)
+        try:
+            state = comm.state()
+            assert state is not None and type(state).__name__ == "RtdeState"
+            assert comm.controller_version == (*emu.version, 0, 0)[:4]
+            assert comm.stream_period == pytest.approx(emu.period)
+            since = time.monotonic()
+            keep_moving(comm, 0.3)
+            cmds = [c for c in emu.commands(since) if c.kind == "speedj"]
+            assert len(cmds) >= 15 and all(c.accepted for c in cmds)
+            np.testing.assert_allclose(comm.state().qd_actual, MOVING, atol=0.02)  # type: ignore[union-attr]
+            assert comm.faults() == []
+        finally:
+            comm.close()
+
+
+def test_auto_falls_back_to_realtime_without_rtde_and_rtde_alone_fails_clearly() -> None:
+    with emulator(firmware="3.15", rtde_port=None) as emu:
+        base = {"port": emu.port, "dashboard_port": emu.dashboard_port, "reconnect": False}
+        from ur5_link_support import free_port
+
+        dead = free_port()
+        with UR5Communicator(LinkConfig(**base, state="auto", rtde_port=dead)).start() as comm:  # type: ignore[arg-type]
+            state = comm.state()
+            assert state is not None and state.message_size == 1116
+        comm = UR5Communicator(LinkConfig(**base, state="rtde", rtde_port=dead))  # type: ignore[arg-type]
+        with pytest.raises(LinkError, match=f"RTDE at 127.0.0.1:{dead}"):
+            comm.start(wait=0.5)
+
+
+def test_rtde_version_against_the_configured_firmware() -> None:
+    with emulator(firmware="5.12") as emu:
+        config = LinkConfig(
+            port=emu.port,
+            dashboard_port=emu.dashboard_port,
+            state="rtde",
+            rtde_port=emu.rtde_port,
+            firmware="3.15",
+            reconnect=False,
+        )
+        with pytest.raises(LinkError, match="runs software 5.12.0.0, but firmware 3.15"):
+            UR5Communicator(config).start(wait=0.5)

@@ -43,8 +43,10 @@ from ppor.ur5.link.packets import (
     RealtimeState,
     parse_packet,
 )
+from ppor.ur5.link.rtde import RtdeError, RtdeState
+from ppor.ur5.link.rtde_client import RtdeSource
 from ppor.ur5.link.urscript import URScriptError, format_movej, format_speedj, format_stopj
-from ppor.ur5.link.versions import CB3_PERIOD, stream_period
+from ppor.ur5.link.versions import CB3_PERIOD, format_version, stream_period
 
 __all__ = [
     "FaultEvent",
@@ -78,7 +80,8 @@ class UR5Communicator:
         self._lock = threading.Lock()
         self._state_cv = threading.Condition(self._lock)
         self._send_lock = threading.Lock()
-        self._state: RealtimeState | None = None
+        self._state: RealtimeState | RtdeState | None = None
+        self.controller_version: tuple[int, ...] | None = None  # as RTDE reported it
         self._state_seq = 0
         self._state_at = 0.0
         self._cmd = _Command("none", "", 0.0)
@@ -395,7 +398,65 @@ class UR5Communicator:
             halted = self._halt is not None
         if halted:  # coming back from a fault: the first thing the controller hears is a stop
             self._send_line(format_stopj(self.config.fault_stop_a), "stopj")
+        source = self._open_rtde()
+        if source is False:
+            return
+        try:
+            self._stream(sock, source)
+        finally:
+            if isinstance(source, RtdeSource):
+                source.close()
+
+    def _open_rtde(self) -> RtdeSource | None | bool:
+        """The RTDE source the configuration asks for; None: read the realtime stream;
+        False: RTDE was required and failed (the fault is recorded)."""
+        cfg = self.config
+        if cfg.state == "realtime":
+            return None
+        try:
+            source = RtdeSource.open(cfg.host, cfg.rtde_port, cfg.connect_timeout)
+        except (OSError, RtdeError, PacketError) as exc:
+            if cfg.state == "auto" and isinstance(exc, ConnectionRefusedError):
+                log.info(
+                    "ur5: no RTDE at %s:%d (%s); reading the realtime stream",
+                    cfg.host,
+                    cfg.rtde_port,
+                    exc,
+                )
+                return None
+            self._fault(
+                FaultKind.DISCONNECTED,
+                f"RTDE at {cfg.host}:{cfg.rtde_port}: {exc}",
+                time.monotonic(),
+            )
+            return False
+        wanted = cfg.version
+        if wanted is not None and wanted[:2] != source.version[:2]:
+            source.close()
+            self._fault(
+                FaultKind.MALFORMED_PACKET,
+                f"the controller runs software {format_version(source.version)}, but firmware "
+                f"{cfg.firmware_label()} was configured",
+                time.monotonic(),
+            )
+            return False
+        self._period = stream_period(source.version)
+        self.controller_version = source.version
+        log.info(
+            "ur5 RTDE: software %s, protocol %d, %.0f Hz",
+            format_version(source.version),
+            source.protocol,
+            1.0 / self._period,
+        )
+        return source
+
+    def _stream(self, sock: socket.socket, source: RtdeSource | None) -> None:
+        """Read states (from RTDE, or the realtime stream) and answer each control tick on
+        the realtime socket; with RTDE the realtime stream is read and dropped."""
         framer = PacketFramer(self.config.expected_size(), self.config.firmware_label())
+        state_sock = sock if source is None else source.sock
+        socks = [state_sock] if source is None else [state_sock, sock]
+        what = "state packet" if source is None else "RTDE data package"
         last_rx = time.monotonic()
         self._last_time = None
         self._last_cmd_t = None
@@ -405,7 +466,7 @@ class UR5Communicator:
             now = time.monotonic()
             limit = self.config.reconnect_after if self._stale else self.stale_after()
             wait = max(0.0, min(0.05, last_rx + limit - now))
-            readable, _, _ = select.select([sock], [], [], wait)
+            readable, _, _ = select.select(socks, [], [], wait)
             now = time.monotonic()
             if not readable:
                 if now - last_rx >= limit:
@@ -414,7 +475,7 @@ class UR5Communicator:
                             self._stale = True
                         self._fault(
                             FaultKind.STALE_STREAM,
-                            f"no state packet for {now - last_rx:.3f} s "
+                            f"no {what} for {now - last_rx:.3f} s "
                             f"(limit {self.stale_after():.3f} s)",
                             now,
                         )
@@ -426,27 +487,41 @@ class UR5Communicator:
                         )
                         return
                 continue
-            try:
-                data = sock.recv(65536)
-            except (TimeoutError, BlockingIOError):
-                continue
-            except OSError as exc:
-                self._fault(FaultKind.DISCONNECTED, f"connection lost: {exc}", time.monotonic())
-                return
-            if not data:
-                # The peer closed; the link is down, so the stop attempt will find no socket.
-                with self._send_lock:
-                    self._sock = None
-                self._fault(FaultKind.DISCONNECTED, "controller closed the connection", now)
-                return
-            try:
-                packets = framer.feed(data)
-                states = [parse_packet(p) for p in packets]
-                for state in states:
-                    self._check_time(state)
-            except PacketError as exc:
-                self._fault(FaultKind.MALFORMED_PACKET, f"{exc}; reconnecting", time.monotonic())
-                return
+            states: list[RealtimeState | RtdeState] = []
+            for ready in readable:
+                name = "RTDE" if ready is not sock else "realtime"
+                try:
+                    data = ready.recv(65536)
+                except (TimeoutError, BlockingIOError):
+                    continue
+                except OSError as exc:
+                    self._fault(
+                        FaultKind.DISCONNECTED, f"{name} connection lost: {exc}", time.monotonic()
+                    )
+                    return
+                if not data:
+                    # The peer closed; the stop attempt will find no socket if it was 30003.
+                    if ready is sock:
+                        with self._send_lock:
+                            self._sock = None
+                    self._fault(
+                        FaultKind.DISCONNECTED, f"controller closed the {name} connection", now
+                    )
+                    return
+                if ready is not state_sock:
+                    continue  # the realtime stream, while RTDE carries the states
+                try:
+                    if source is None:
+                        states += [parse_packet(p) for p in framer.feed(data)]
+                    else:
+                        states += source.feed(data)
+                    for state in states:
+                        self._check_time(state)
+                except (PacketError, RtdeError) as exc:
+                    self._fault(
+                        FaultKind.MALFORMED_PACKET, f"{exc}; reconnecting", time.monotonic()
+                    )
+                    return
             if not states:
                 continue
             last_rx = now
@@ -488,7 +563,7 @@ class UR5Communicator:
             return False
         return True
 
-    def _check_time(self, state: RealtimeState) -> None:
+    def _check_time(self, state: RealtimeState | RtdeState) -> None:
         last = self._last_time
         if last is not None:
             if not (last <= state.time < last + 60.0):
@@ -498,7 +573,7 @@ class UR5Communicator:
                 self._period = round(step, 4)
         self._last_time = state.time
 
-    def _check_safety(self, state: RealtimeState, now: float) -> None:
+    def _check_safety(self, state: RealtimeState | RtdeState, now: float) -> None:
         mode = state.safety_mode
         if mode in (SAFETY_NORMAL, SAFETY_REDUCED):
             if self._in_pstop:
