@@ -3,9 +3,10 @@
 ``RealtimeClock`` keeps a fixed grid of deadlines (no drift): it sleeps until shortly before
 the next one and busy-waits the last stretch on ``time.perf_counter_ns`` (monotonic), since
 ``time.sleep`` alone wakes up to a millisecond late. A cycle that starts after its deadline
-plus a tolerance is an overrun; the grid then re-anchors at that moment instead of firing a
-burst of catch-up cycles. Every cycle's period and busy time go into a preallocated ring
-buffer, so a cycle allocates nothing; ``stats()`` summarises them on demand.
+plus a tolerance does not wait: the grid re-anchors at that moment instead of firing a burst
+of catch-up cycles. What an overrun is, is ``OverrunRule``'s alone, for this clock and the
+actor's loop. Every cycle's period and busy time go into a preallocated ring buffer, so a
+cycle allocates nothing; ``stats()`` summarises them on demand.
 """
 
 from __future__ import annotations
@@ -21,6 +22,33 @@ _NS = 1_000_000_000
 # The GIL switch interval of a process with a time-critical thread (the actor's loop, the UR5
 # link): another thread holding the GIL gives it up after this long, not after 5 ms.
 REALTIME_SWITCH_INTERVAL_S = 0.0005
+OVERRUN_TOLERANCE = 0.1  # of dt: how far past its deadline a cycle may wake
+
+
+@dataclass(frozen=True)
+class OverrunRule:
+    """The one definition of an overrun, for every paced loop (this clock, the actor's loop).
+
+    A cycle overran when it woke, measured after the wake-up returned, more than
+    ``tolerance_ns`` past its deadline, ``dt_ns`` after the previous cycle's wake-up: its
+    period was over dt + tolerance. Measured after the wake, a sleep that itself wakes late
+    counts as much as work that ran long. From the previous wake-up, not a fixed grid, so a
+    loop paced by another clock (the UR5 controller's stream) cannot drift into overruns.
+    """
+
+    dt_ns: int
+    tolerance_ns: int
+
+    @classmethod
+    def of(cls, dt: float, tolerance: float = OVERRUN_TOLERANCE) -> OverrunRule:
+        """The rule for period ``dt`` (s), ``tolerance`` a fraction of dt."""
+        return cls(round(dt * _NS), round(dt * tolerance * _NS))
+
+    def lateness(self, last_wake_ns: int, wake_ns: int) -> int | None:
+        """How far past its deadline the cycle woke (ns) when that is an overrun, else None
+        (and always None unpaced, dt = 0)."""
+        late = wake_ns - last_wake_ns - self.dt_ns
+        return late if self.dt_ns > 0 and late > self.tolerance_ns else None
 
 
 @dataclass(frozen=True)
@@ -68,6 +96,10 @@ class _CycleRecorder:
     def _record_overrun(self, deadline: int, lateness: int) -> None:
         self._overrun_log[self.overruns % len(self._overrun_log)] = (deadline, lateness)
         self.overruns += 1
+
+    def periods_ns(self) -> np.ndarray:
+        """The recorded periods (ns), a copy: the latest ``capacity`` of them."""
+        return self._periods[: min(self._n, len(self._periods))].copy()
 
     def overrun_events(self) -> list[tuple[int, int]]:
         """The latest overruns as (deadline ns, lateness ns), oldest first."""
@@ -146,13 +178,16 @@ class RealtimeClock(_CycleRecorder):
         capacity: int = 65536,
     ) -> None:
         """``spin``: final stretch busy-waited (s); ``tolerance``: lateness that is an overrun
-        (default 10 % of dt)."""
+        (s; default ``OVERRUN_TOLERANCE`` of dt), and that a cycle may start late and still
+        wait for its deadline."""
         if dt <= 0:
             raise ValueError("dt must be > 0")
         super().__init__(dt, capacity)
         self._dt_ns = round(dt * _NS)
         self._spin_ns = round(spin * _NS)
-        self._tol_ns = round((0.1 * dt if tolerance is None else tolerance) * _NS)
+        tol = OVERRUN_TOLERANCE * dt if tolerance is None else tolerance
+        self.rule = OverrunRule(self._dt_ns, round(tol * _NS))
+        self._tol_ns = self.rule.tolerance_ns
         self._deadline: int | None = None
 
     def start(self) -> None:
@@ -170,7 +205,6 @@ class RealtimeClock(_CycleRecorder):
         busy = now - self._last_wake if self._last_wake is not None else 0
         deadline = self._deadline
         if now > deadline + self._tol_ns:
-            self._record_overrun(deadline, now - deadline)
             deadline = now  # re-anchor: start this cycle late rather than bursting
         else:
             remaining = deadline - now - self._spin_ns
@@ -179,6 +213,10 @@ class RealtimeClock(_CycleRecorder):
             while time.perf_counter_ns() < deadline:
                 pass
         wake = time.perf_counter_ns()
+        if self._last_wake is not None:  # counted after the wake: a late sleep is an overrun
+            late = self.rule.lateness(self._last_wake, wake)
+            if late is not None:
+                self._record_overrun(wake - late, late)
         self._record(wake, busy)
         self.last_late_ns = wake - self._deadline
         self._deadline = deadline + self._dt_ns

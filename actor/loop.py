@@ -37,6 +37,7 @@ import numpy as np
 
 from ppor.actor.histogram import Histogram
 from ppor.actor.rows import ChunkWriter, Outbox, Rollouts
+from ppor.clock import OVERRUN_TOLERANCE, OverrunRule
 from ppor.policy.networks import Agent
 
 __all__ = [
@@ -162,7 +163,7 @@ class LoopConfig:
     chunk_max: int = 256
     lockstep_batch: int | None = None
     dt: float = 0.0
-    overrun_tolerance: float = 0.1  # fraction of dt by which a period may exceed dt
+    overrun_tolerance: float = OVERRUN_TOLERANCE  # of dt: clock.OverrunRule
     hold_poll_s: float = 0.002
     seed: int = 0
     deterministic: bool = False
@@ -246,7 +247,7 @@ class ActorLoop:
         self.arrivals = 0
         self._latency_cache: dict[str, tuple[int, dict[str, float]]] = {}
         self._dt_ns = round(cfg.dt * _NS)
-        self._overrun_ns = round(cfg.dt * (1.0 + cfg.overrun_tolerance) * _NS)
+        self._overrun_rule = OverrunRule.of(cfg.dt, cfg.overrun_tolerance)
         self._last_wake: int | None = None
         self._started_ns: int | None = None
         self._first_policy_ns: int | None = None
@@ -520,7 +521,7 @@ class ActorLoop:
         self.cycles += 1
         if self._dt_ns:
             self.jitter_hist.add(abs(period - self._dt_ns))
-            if period > self._overrun_ns:
+            if self._overrun_rule.lateness(last, wake) is not None:
                 self._log_overrun(last, period, t0, t_act, t_env, wake)
 
     def _log_overrun(

@@ -153,9 +153,12 @@ def test_weights_swap_between_cycles(ur5: gym.Env) -> None:
     slot, out = PolicySlot(), ListOutbox()
     k = 37
 
+    stamped: list[int] = []
+
     def offer_mid_cycle(i: int) -> None:
         if i == k:  # inside env.step of row k: that row keeps the policy it acted with
-            slot.offer(PolicyHandle(a1, 1, 1, time.monotonic_ns()))
+            stamped.append(time.monotonic_ns())
+            slot.offer(PolicyHandle(a1, 1, 1, stamped[0]))
 
     env = Recording(ur5, offer_mid_cycle)
     slot.offer(PolicyHandle(a0, 0, 0))
@@ -169,7 +172,10 @@ def test_weights_swap_between_cycles(ur5: gym.Env) -> None:
     np.testing.assert_allclose(r["logp_mu"], np.concatenate([lp0, lp1]), atol=1e-4)
     s = loop.stats()
     assert s["swaps"] == 2 and s["policy_version"] == 1
-    assert 0.0 <= s["weights_latency_max_ms"] < 10_000
+    # one timed swap (a0 had no stamp): from its stamp to row k+1's act, inside the run
+    elapsed_ms = (time.monotonic_ns() - stamped[0]) / 1e6
+    assert loop.latencies == 1 and 0.0 < s["weights_latency_max_ms"] <= elapsed_ms
+    assert s["weights_latency_p50_ms"] == s["weights_latency_max_ms"]
 
 
 def test_swap_from_another_thread_lands_whole_at_one_boundary(ur5: gym.Env) -> None:
@@ -179,7 +185,7 @@ def test_swap_from_another_thread_lands_whole_at_one_boundary(ur5: gym.Env) -> N
     loop = ActorLoop(ur5, FastClock(), slot, out, config=LoopConfig(seed=5))
     th = run_in_thread(loop, 600)
     for i in range(1, 6):
-        wait_for(lambda i=i: loop.steps >= i * 90)
+        assert wait_for(lambda i=i: loop.steps >= i * 90)
         slot.offer(PolicyHandle(agents[i], i, i))
     th.join(30)
     r = rows(out.chunks)

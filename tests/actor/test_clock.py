@@ -4,10 +4,22 @@ from __future__ import annotations
 
 import gc
 import time
+import types
+import weakref
 
+import numpy as np
 import pytest
 
-from ppor.clock import CycleStats, FastClock, GcPauses, RealtimeClock, freeze_heap, make_clock
+import ppor.clock
+from ppor.clock import (
+    CycleStats,
+    FastClock,
+    GcPauses,
+    OverrunRule,
+    RealtimeClock,
+    freeze_heap,
+    make_clock,
+)
 
 
 def test_fast_clock_returns_at_once_and_counts_cycles() -> None:
@@ -38,22 +50,80 @@ def test_realtime_clock_run_of_a_few_hundred_cycles_reports_jitter() -> None:
     assert stats.mean == pytest.approx(dt, rel=0.5)
     assert 0.0 < stats.p50 <= stats.p99 <= stats.max
     assert 0.0 <= stats.jitter_p50 <= stats.jitter_p99 <= stats.jitter_max
-    assert 0 <= stats.overruns < 300
+    # however many this machine made: the overruns are exactly the periods over dt + 10 %,
+    # each logged with its lateness past the deadline (the period minus dt)
+    periods = clock.periods_ns()
+    limit = round(dt * 1e9) + clock.rule.tolerance_ns
+    assert stats.overruns == int(np.sum(periods > limit)) == len(clock.overrun_events())
+    late = sorted(int(p) - round(dt * 1e9) for p in periods if p > limit)
+    assert sorted(d for _, d in clock.overrun_events()) == late
     assert set(stats.as_dict()) >= {"jitter_p99", "overruns", "count"}
 
 
-def test_overruns_are_counted_and_the_grid_re_anchors() -> None:
+class VirtualTime:
+    """A stand-in for the ``time`` module inside ``ppor.clock``: perf_counter_ns moves 1 µs
+    a read, and a sleep wakes exactly when asked, or ``oversleep_ns`` later for the sleeps
+    chosen, as a loaded kernel wakes a sleeper late."""
+
+    def __init__(self, late_sleeps: dict[int, int]) -> None:
+        self.now, self.sleeps, self.late_sleeps = 10**12, 0, late_sleeps
+
+    def perf_counter_ns(self) -> int:
+        self.now += 1_000
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += round(seconds * 1e9) + self.late_sleeps.get(self.sleeps, 0)
+        self.sleeps += 1
+
+
+def virtual_time(monkeypatch: pytest.MonkeyPatch, late_sleeps: dict[int, int]) -> VirtualTime:
+    fake = VirtualTime(late_sleeps)
+    monkeypatch.setattr(ppor.clock, "time", types.SimpleNamespace(
+        perf_counter_ns=fake.perf_counter_ns, sleep=fake.sleep))  # fmt: skip
+    return fake
+
+
+def test_a_sleep_that_wakes_late_is_an_overrun(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The loop enters every wait on time; one sleep wakes 8 ms late. That cycle's period is
+    48 ms and it is one overrun, 8 ms past its deadline (the rule counts after the wake: a
+    clock that looked only at when the wait began saw none)."""
+    fake = virtual_time(monkeypatch, {5: 10_000_000})  # it ends 2 ms early, to spin: 8 ms past
+    clock = RealtimeClock(0.04)
+    clock.start()
+    for _ in range(10):
+        clock.wait_next()
+    stats = clock.stats()
+    assert stats.count == 10 and stats.overruns == 1
+    ((_, late),) = clock.overrun_events()
+    assert 8_000_000 <= late < 8_100_000 and stats.max == pytest.approx(0.048, abs=1e-4)
+    assert fake.sleeps == 10
+
+
+def test_the_rule_is_lateness_past_dt_after_the_last_wake() -> None:
+    rule = OverrunRule.of(0.04)
+    assert rule.tolerance_ns == 4_000_000
+    assert rule.lateness(0, 44_000_000) is None  # 4 ms late: within the tolerance
+    assert rule.lateness(0, 44_000_001) == 4_000_001
+    assert rule.lateness(0, 48_000_000) == 8_000_000
+    assert OverrunRule.of(0.0).lateness(0, 10**9) is None  # unpaced: never an overrun
+
+
+def test_overruns_are_counted_and_the_grid_re_anchors(monkeypatch: pytest.MonkeyPatch) -> None:
+    fake = virtual_time(monkeypatch, {})
     clock = RealtimeClock(0.002, tolerance=0.0005)
     clock.start()
     clock.wait_next()
-    time.sleep(0.01)  # a cycle that took 5 dt
+    fake.now += 10_000_000  # a cycle whose work took 5 dt
     clock.wait_next()
-    t0 = time.perf_counter()
+    t0 = fake.now
     clock.wait_next()  # the next cycle gets a whole dt again, not a catch-up burst
-    assert time.perf_counter() - t0 >= 0.0015
+    assert fake.now - t0 >= 2_000_000
     stats = clock.stats()
     assert stats.overruns == 1 and stats.count == 3
-    assert stats.busy_max >= 0.009
+    assert stats.busy_max >= 0.01
+    ((_, late),) = clock.overrun_events()
+    assert late == pytest.approx(8_000_000, abs=50_000)  # 10 ms of work, less the 2 ms dt
 
 
 def test_ring_buffer_keeps_the_latest_cycles() -> None:
@@ -101,9 +171,24 @@ def test_gc_pauses_records_every_collection_and_keeps_the_long_ones() -> None:
 
 
 def test_freeze_heap_takes_every_live_object_out_of_collections() -> None:
-    keep = [object() for _ in range(1000)]
+    """Garbage made before it is collected by it; what was alive then, the collector no
+    longer traverses: a cycle frozen alive survives a full collection once unreachable,
+    and is freed only after ``gc.unfreeze``."""
+
+    class Node:
+        def __init__(self) -> None:
+            self.me = self  # a reference cycle: only the collector frees it
+
+    dead, alive = Node(), Node()
+    dead_ref, alive_ref = weakref.ref(dead), weakref.ref(alive)
+    del dead
     try:
         freeze_heap()
-        assert gc.get_freeze_count() >= len(keep)
+        assert dead_ref() is None  # the one collection before the freeze freed it
+        del alive
+        gc.collect()
+        assert alive_ref() is not None  # frozen: out of the collector's sight
     finally:
         gc.unfreeze()
+    gc.collect()
+    assert alive_ref() is None
