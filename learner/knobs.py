@@ -85,7 +85,8 @@ KNOBS: tuple[Knob, ...] = (
     Knob(
         "off_minibatches",
         "int",
-        "minibatches per off-policy epoch (default batch/minibatch)",
+        "minibatches per off-policy epoch (preset: 10 in ur5-replay/fetch-replay, "
+        "batch/minibatch in the -literal presets)",
         min=1,
     ),
     Knob("batch_size", "int", "on-policy batch size (sac: transitions per progress row)", min=1),
@@ -150,9 +151,11 @@ def _knob_options(table: tuple[Knob, ...]) -> Callable[[Callable[..., Any]], Cal
             if k.dest not in taken
         ]
 
+        added = {p.name for p in extra}
+
         @functools.wraps(fn)
         def wrapper(*args: Any, **kwargs: Any) -> Any:
-            knobs = {k.dest: kwargs.pop(k.dest) for k in table if k.dest in kwargs}
+            knobs = {d: kwargs.pop(d) for d in added if d in kwargs}
             return fn(*args, knobs=knobs, **kwargs)
 
         params = own + extra
@@ -163,11 +166,35 @@ def _knob_options(table: tuple[Knob, ...]) -> Callable[[Callable[..., Any]], Cal
     return decorate
 
 
+def is_replay_knob(knob: Knob) -> bool:
+    """Whether the replay server needs the knob too: its batches, its capacity and every
+    setting of the recompute (ρ, λ-returns, V-trace) it runs for the learner."""
+    return knob.field.startswith("recompute.") or knob.dest in ("batch_size", "buffer_size")
+
+
+def knob_args(knobs: dict[str, Any], which: Callable[[Knob], bool] | None = None) -> list[str]:
+    """The given knobs as the flags a user would type (``--lr 0.0001 --no-obs-norm``), for a
+    process that starts another with the same settings; ``which`` picks among them."""
+    args: list[str] = []
+    for dest, value in knobs.items():
+        knob = _ALL_BY_DEST.get(dest)
+        if value is None or knob is None or (which is not None and not which(knob)):
+            continue
+        if knob.kind == "bool":
+            name = knob.option[2:]
+            args.append(f"--{name}" if value else f"--no-{name}")
+        else:
+            args += [knob.option, str(value)]
+    return args
+
+
 with_knobs = _knob_options(KNOBS)
 with_knobs.__doc__ = """Adds every PPO knob as a keyword option of a typer command; the command
 receives them as one ``knobs`` dict (dest -> value or None)."""
 # ``ppor train``: the PPO knobs and SAC's own.
 with_train_knobs = _knob_options(KNOBS + SAC_KNOBS)
+# ``ppor replay``: what the replay server needs of the learner's settings.
+with_replay_knobs = _knob_options(tuple(k for k in KNOBS if is_replay_knob(k)))
 
 
 def flag_of(dest: str) -> str:

@@ -14,7 +14,12 @@ from pathlib import Path
 import typer
 
 from ppor.errors import PporError
-from ppor.learner.knobs import with_train_knobs
+from ppor.learner.knobs import (
+    is_replay_knob,
+    knob_args,
+    with_replay_knobs,
+    with_train_knobs,
+)
 from ppor.protocol.run_folder import DEFAULT_RUN, claim_run_folder
 
 RUN_HELP = "run id: the key space ppor/<run>/v1/..."
@@ -56,6 +61,7 @@ def _env_space(env: str) -> tuple[int, int, tuple[float, ...], tuple[float, ...]
     return out
 
 
+@with_replay_knobs
 def replay(
     env: str = typer.Option("ur5-sim", help="env family, for the preset"),
     variant: str = typer.Option("replay", help="ppo, replay or sac (the learner's)"),
@@ -72,15 +78,19 @@ def replay(
     fsync: bool = typer.Option(
         True, "--fsync/--no-fsync", help="fsync the log before every ack (--no-fsync: tests)"
     ),
+    knobs: dict | None = None,
 ) -> None:
-    """The replay server: durable chunk log, batches, recompute, importance resampling."""
+    """The replay server: durable chunk log, batches, recompute, importance resampling.
+
+    It recomputes for the learner, so it takes the learner's recompute flags (``--gamma``,
+    ``--lam``, ``--lambda-decay``, ...): give both processes the same ones."""
     from ppor.learner.commands import build_train_config
     from ppor.protocol.chunk_log import check_log_writable
     from ppor.protocol.node import open_transport
     from ppor.replay.server import ReplayServer, ReplayServerConfig
 
     variant, _, cfg = build_train_config(
-        env, variant, preset, dict(batch_size=batch_size, buffer_size=buffer_size)
+        env, variant, preset, dict(knobs or {}, batch_size=batch_size, buffer_size=buffer_size)
     )
     if variant == "sac":
         server_cfg = ReplayServerConfig(
@@ -99,9 +109,18 @@ def replay(
     transport = open_transport(listen, connect, zenoh_config, what="replay server")
     server = ReplayServer(transport, run, run_dir, server_cfg)
     _stop_on_signals(server._stop.set)
+    if variant == "sac":
+        what = "uniform FIFO for sac"
+    else:
+        rc = cfg.recompute
+        what = (
+            f"batches and R; recompute gamma={rc.gamma:g} lam={rc.lam:g} "
+            f"lambda_decay={rc.lambda_decay} traj_horizon={rc.traj_horizon} "
+            f"traj_clip={rc.traj_clip} policy_rho_clip={rc.policy_rho_clip}"
+        )
     logging.getLogger("ppor.replay").info(
         "replay server up (%s): batch %d, capacity %d, log %s",
-        "uniform FIFO for sac" if variant == "sac" else "batches and R",
+        what,
         cfg.batch_size,
         cfg.buffer_size,
         server.log.path,
@@ -181,6 +200,7 @@ def learner(
         raise PporError(f"learner ended in state {proc.state}")
 
 
+@with_train_knobs
 def run(
     env: str = typer.Option("ur5-sim", help="ur5-sim (simulated UR5-2D), fetchreach-dense, ..."),
     variant: str = typer.Option("replay", help="ppo, replay or sac"),
@@ -200,18 +220,38 @@ def run(
         help="the core the actors' loops keep to and everything else keeps off: auto "
         "(the last one, for one realtime actor), off, or a core number",
     ),
+    zenoh_config: str | None = typer.Option(
+        None,
+        help="zenoh json5 config of every process of the run (TLS, auth); it says where the "
+        "hub is, so give the hub's with --hub-config",
+    ),
+    hub_config: str | None = typer.Option(
+        None, help="zenoh json5 config of the hub (a router: TLS listener, auth)"
+    ),
+    knobs: dict | None = None,
 ) -> None:
-    """The main job: replay server, learner and N actors as processes, with the live status."""
+    """The main job: replay server, learner and N actors as processes, with the live status.
+
+    Every learner flag of ``ppor train`` applies (the preset's value stands where one is not
+    given); the replay server gets the ones it needs (batches, capacity, recompute)."""
     from ppor.learner.commands import build_train_config
     from ppor.service.run import ServicePlan, resolve_loop_core, run_service
 
     if clock not in ("realtime", "fast"):
         raise PporError(f"unknown clock {clock!r} (choose realtime or fast)")
-    variant, _, cfg = build_train_config(env, variant, preset, None)
+    knobs = knobs or {}
+    variant, _, cfg = build_train_config(env, variant, preset, knobs)  # refused here, first
     if variant == "sac" and lockstep:
         raise PporError("--lockstep waits for each PPO iteration's weights; SAC has none")
-    plan = ServicePlan(env, variant, preset, steps, seed, clock, out, lockstep, port, actors=actors,
-                       loop_cpu=resolve_loop_core(loop_core, clock, actors))  # fmt: skip
+    for path in (zenoh_config, hub_config):
+        if path is not None and not Path(path).is_file():
+            raise PporError(f"zenoh config {path} is not a file")
+    plan = ServicePlan(
+        env, variant, preset, steps, seed, clock, out, lockstep, port, actors=actors,
+        loop_cpu=resolve_loop_core(loop_core, clock, actors),
+        extra_learner=knob_args(knobs), extra_replay=knob_args(knobs, is_replay_knob),
+        zenoh_config=zenoh_config, hub_config=hub_config,
+    )  # fmt: skip
     if lockstep:
         plan.lockstep_batch(cfg.batch_size)  # refused here, before anything starts
     raise typer.Exit(run_service(plan, cfg.batch_size, show_status=status))

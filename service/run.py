@@ -32,6 +32,7 @@ from ppor.protocol import keys
 from ppor.protocol.messages import Control, Encoder
 from ppor.protocol.run_folder import claim_run_folder, stored_run_id
 from ppor.protocol.transport import Transport, ZenohTransport
+from ppor.service.hub import hub_endpoints, open_hub
 
 
 @dataclass
@@ -50,7 +51,11 @@ class ServicePlan:
     batch_size: int | None = None  # None: the preset's
     actor_connect: str | None = None  # where the actors reach the hub (default: endpoint)
     extra_learner: list[str] = field(default_factory=list)
+    extra_replay: list[str] = field(default_factory=list)
     extra_actor: list[str] = field(default_factory=list)
+    # zenoh configs: of every child (clients; the file says where the hub is), of the hub
+    zenoh_config: str | None = None
+    hub_config: str | None = None
     # The core the actors' loops keep to, and every other process of the run (the hub, the
     # learner, the replay server, each actor's bus) keeps off: a core of their own for the
     # real-time loops (None: the scheduler places everything).
@@ -66,6 +71,11 @@ class ServicePlan:
     @property
     def endpoint(self) -> str:
         return f"tcp/127.0.0.1:{self.port}"
+
+    @property
+    def hub_endpoints(self) -> list[str]:
+        """Where the hub listens: its config file's endpoints, else loopback at ``port``."""
+        return hub_endpoints([], self.hub_config) if self.hub_config else [self.endpoint]
 
     @property
     def actor_ids(self) -> list[str]:
@@ -157,7 +167,8 @@ def _cmd(*args: str) -> list[str]:
 def child_commands(plan: ServicePlan, batch_size: int) -> dict[str, list[str]]:
     """Every process's command line (what a user would type on separate machines): the
     replay server, the learner and each actor, by process name."""
-    bus = ["--run", plan.run, "--connect", plan.endpoint]
+    where = ["--zenoh-config", plan.zenoh_config] if plan.zenoh_config else []
+    bus = ["--run", plan.run, *(where or ["--connect", plan.endpoint])]
     preset = ["--preset", plan.preset] if plan.preset else []
     algo = ["--env", plan.env, "--variant", plan.variant, *preset]
     if plan.batch_size is not None:
@@ -169,11 +180,15 @@ def child_commands(plan: ServicePlan, batch_size: int) -> dict[str, list[str]]:
     if (plan.out / "learner.pt").exists():
         learner.append("--resume")
     cmds = {
-        "replay": _cmd("replay", *algo, "--run-dir", str(plan.out), *bus),
+        "replay": _cmd("replay", *algo, "--run-dir", str(plan.out), *bus, *plan.extra_replay),
         "learner": _cmd(*learner),
     }
     for i, aid in enumerate(plan.actor_ids):
-        actor_bus = ["--run", plan.run, "--connect", plan.actor_connect or plan.endpoint]
+        actor_bus = [
+            "--run",
+            plan.run,
+            *(where or ["--connect", plan.actor_connect or plan.endpoint]),
+        ]
         actor = [
             "actor", "--robot", "sim", "--env", plan.env, "--clock", plan.clock,
             "--seed", str(plan.seed + i), "--actor-id", aid, "--run-dir", str(plan.out),
@@ -202,10 +217,15 @@ class Service:
         try:
             # A router, so the children (clients) reach one another through it and any of
             # them, or an actor from elsewhere, can (re)start at any time.
-            self.hub: Transport = ZenohTransport.open(listen=[plan.endpoint], mode="router")
+            if plan.hub_config:
+                self.hub: Transport = open_hub([], plan.hub_config)
+            else:
+                self.hub = ZenohTransport.open(listen=[plan.endpoint], mode="router")
         except Exception as exc:
             if self._own_cpus is not None:
                 os.sched_setaffinity(0, self._own_cpus)
+            if isinstance(exc, PporError):
+                raise
             raise PporError(f"cannot listen on {plan.endpoint} (busy? try --port): {exc}") from None
         self.encoder = Encoder(plan.run, "run/supervisor")
         self.procs: dict[str, subprocess.Popen] = {}
@@ -302,7 +322,8 @@ def run_service(plan: ServicePlan, batch_size: int, show_status: bool = True) ->
     svc = Service(plan, batch_size)
     console.print(
         f"[bold]ppor run[/] run={plan.run} env={plan.env} variant={plan.variant} "
-        f"clock={plan.clock} steps={plan.steps} actors={plan.actors} hub={plan.endpoint} "
+        f"clock={plan.clock} steps={plan.steps} actors={plan.actors} "
+        f"hub={','.join(plan.hub_endpoints)} "
         f"(router) loop-core={'off' if svc.actor_cpus is None else min(svc.actor_cpus)} "
         f"-> {plan.out}"
     )

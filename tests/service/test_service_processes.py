@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from service_support import SMALL, StatsWatch, learner_rows, plan
@@ -172,3 +173,55 @@ def test_loop_core_choices() -> None:
     for bad in ("moon", "-1", str(os.cpu_count())):
         with pytest.raises(PporError, match="--loop-core"):
             resolve_loop_core(bad, "realtime")
+
+
+def _loopback_configs(tmp_path, port: int) -> tuple[str, str]:
+    """A hub config and a client config of our own (never zenoh's default): loopback only."""
+    quiet = '"scouting": {"multicast": {"enabled": false}, "gossip": {"enabled": false}}'
+    ep = f'"tcp/127.0.0.1:{port}"'
+    hub, client = tmp_path / "hub.json5", tmp_path / "client.json5"
+    hub.write_text(f'{{"mode": "router", "listen": {{"endpoints": [{ep}]}}, {quiet}}}')
+    client.write_text(f'{{"mode": "client", "connect": {{"endpoints": [{ep}]}}, {quiet}}}')
+    return str(hub), str(client)
+
+
+def test_ppor_run_forwards_every_learner_flag_and_the_zenoh_configs(tmp_path) -> None:
+    """The main job is tuned like ``ppor train``: the flags reach the learner (config.json)
+    and, where the recompute needs them, the replay server; every process takes the
+    zenoh configs (the hub its own), none the default endpoint."""
+    out, port = tmp_path / "run", free_port()
+    hub_cfg, client_cfg = _loopback_configs(tmp_path, port)
+    cmd = [
+        sys.executable, "-m", "ppor.cli", "run", "--clock", "fast", "--no-status",
+        "--steps", "1000", "--out", str(out), "--port", str(free_port()),
+        "--batch-size", "500", "--minibatch-size", "50", "--epochs", "1", "--off-epochs", "1",
+        "--off-minibatches", "4", "--lr", "1e-4", "--lam", "0.9", "--no-lambda-decay",
+        "--zenoh-config", client_cfg, "--hub-config", hub_cfg,
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert f"hub=tcp/127.0.0.1:{port}" in done.stderr
+    saved = json.loads((out / "config.json").read_text())["config"]
+    assert saved["off_minibatches"] == 4 and saved["lr"] == 1e-4 and saved["batch_size"] == 500
+    assert saved["recompute"]["lam"] == 0.9 and saved["recompute"]["lambda_decay"] is False
+    replay_log = (out / "replay.log").read_text()
+    assert "lam=0.9 lambda_decay=False" in replay_log and "batch 500" in replay_log
+    assert [int(r["steps"]) for r in learner_rows(out)] == [500, 1000]
+
+
+def test_child_commands_carry_the_flags_each_process_needs() -> None:
+    from ppor.learner.knobs import is_replay_knob, knob_args
+    from ppor.service.run import child_commands
+
+    knobs = {"lr": 1e-4, "lam": 0.9, "obs_norm": False, "vf_clip": "off", "ent_coef": None}
+    p = ServicePlan(
+        out=Path("runs/x"), extra_learner=knob_args(knobs),
+        extra_replay=knob_args(knobs, is_replay_knob), zenoh_config="c.json5",
+    )  # fmt: skip
+    cmds = child_commands(p, 2000)
+    learner, replay, actor = (" ".join(cmds[k]) for k in ("learner", "replay", "actor"))
+    assert "--lr 0.0001 --lam 0.9 --no-obs-norm --vf-clip off" in learner
+    assert "--lam 0.9" in replay and "--lr" not in replay and "--obs-norm" not in replay
+    assert "--ent-coef" not in learner
+    for cmd in (learner, replay, actor):
+        assert "--zenoh-config c.json5" in cmd and "--connect" not in cmd
