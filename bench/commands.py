@@ -35,10 +35,14 @@ def bench_env(
     result.update({f"machine_{k}": v for k, v in floor.items()})
     if as_json:
         print(json_line(result))
-        return
-    from rich.console import Console
+    else:
+        from rich.console import Console
 
-    Console().print(render_table(result))
+        Console().print(render_table(result))
+    if result.get("overruns_unaccounted"):
+        from ppor.errors import PporError
+
+        raise PporError(f"bench env: {result['overruns_unaccounted']}")
 
 
 def bench_floor(

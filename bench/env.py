@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from ppor.bench.common import other_cpu, training_load
-from ppor.bench.stalls import StallProbe, attribution_report, probe_summary
+from ppor.bench.stalls import StallProbe, attribution_report, probe_summary, unaccounted
 from ppor.errors import PporError
 
 ENVS = ("ur5-sim",)
@@ -105,7 +105,9 @@ def bench_realtime(
     loop_cpu: int | None = None,
 ) -> dict[str, Any]:
     """Cycle period, jitter and overruns of the wall-clock-paced env over one long episode,
-    paced under SCHED_FIFO at ``rt_priority`` like the actor (0: normal scheduling)."""
+    paced under SCHED_FIFO at ``rt_priority`` like the actor (0: normal scheduling).
+    ``overruns_unaccounted`` says why the split does not add up to the clock's count (then
+    ``ppor bench env`` fails), else None."""
     from ppor.clock import GcPauses, clear_realtime_priority, freeze_heap, set_realtime_priority
     from ppor.ur5.sim.reacher import make_ur5_reacher
 
@@ -128,6 +130,9 @@ def bench_realtime(
             if rt_priority > 0:
                 clear_realtime_priority()
     env.close()
+    attribution = attribution_report(
+        "overruns", clock.overrun_events(), probe, gc_pauses=gc_pauses.events()
+    )
     ms = {k: v * 1e3 for k, v in stats.as_dict().items() if k not in ("count", "overruns")}
     return {
         "env": "ur5-sim",
@@ -143,9 +148,8 @@ def bench_realtime(
         "jitter_max_ms": ms["jitter_max"],
         "busy_p99_ms": ms["busy_p99"],
         "overruns": stats.overruns,
-        **attribution_report(
-            "overruns", clock.overrun_events(), probe, gc_pauses=gc_pauses.events()
-        ),
+        **attribution,
+        "overruns_unaccounted": unaccounted("overruns", attribution, stats.overruns),
         **gc_pauses.stats(),
         **probe_summary(probe),
         "scheduling": scheduling,

@@ -29,7 +29,9 @@ from ppor.bench.stalls import (
     attribution_report,
     probe_floor,
     probe_summary,
+    refusal,
     split_events,
+    unaccounted,
 )
 from ppor.errors import PporError
 from ppor.protocol import keys
@@ -122,11 +124,14 @@ def command(
             }
         )
     )
-    final = folder / "actor-a0.json"
-    doc = json.loads(final.read_text()) if final.exists() else {}
-    events = [tuple(e) for e in doc.get("overrun_events_ns", [])]
+    doc = actor_record(folder, "a0")
+    events = [tuple(e) for e in doc["overrun_events_ns"]]
     phases = doc.get("overrun_phases_ns", [])
     gc_pauses = [tuple(e) for e in doc.get("gc_pause_events_ns", [])]
+    overruns = int(doc["stats"]["overruns"])  # the loop's own count, at its end
+    attribution = attribution_report(
+        "overruns", events, probe, gc_pauses=gc_pauses, core_probe=on_core
+    )
     a = latest.get("actor", {})
     lrn = latest.get("learner", {})
     rep = latest.get("replay", {})
@@ -140,8 +145,8 @@ def command(
         "steps": a.get("steps"),
         "jitter_p99_ms": a.get("jitter_p99_ms"),
         "jitter_max_ms": a.get("jitter_max_ms"),
-        "overruns": a.get("overruns"),
-        **attribution_report("overruns", events, probe, gc_pauses=gc_pauses, core_probe=on_core),
+        "overruns": overruns,
+        **attribution,
         "overruns_own_phases_ms": own_phases(events, phases, probe, on_core),
         "isolated_loop_core": plan.loop_cpu,
         "core_probe_stalls": len(on_core.stalls) if on_core is not None else None,
@@ -190,6 +195,23 @@ def command(
         payload["extrapolated_150k_wall_h"] = 150_000 * per / 3600
     rows = [(k, str(v)) for k, v in payload.items() if k not in ("bench",) and "events" not in k]
     report("service", rows, payload, json_out)
+    wrong = unaccounted("overruns", attribution, overruns)
+    if wrong is not None:
+        raise PporError(f"bench service: {wrong} (run folder {folder})")
+
+
+def actor_record(folder: Path, actor_id: str) -> dict:
+    """The record an actor writes into its run folder at its end (``actor-<id>.json``): its
+    final Stats and its overrun events. Missing or without events, the bench cannot count
+    its overruns: an error, never 0."""
+    path = folder / f"actor-{actor_id}.json"
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError) as e:
+        raise PporError(f"bench service: no readable {path.name} in {folder} ({e})") from None
+    if "overrun_events_ns" not in doc or "overruns" not in doc.get("stats", {}):
+        raise PporError(f"bench service: {path} has no overrun events or count")
+    return doc
 
 
 RT_PRIORITY = ActorOptions.rt_priority  # the actor's loop, as the service starts it
@@ -207,8 +229,8 @@ def own_phases(
 ) -> list[dict]:
     """Where each own overrun's period went (`actor.loop.OVERRUN_PHASES`), in ms: the phase
     that took the extra milliseconds is where to look."""
-    if len(phases) != len(events):  # an actor from before the phases were logged
-        return []
+    if len(phases) != len(events) or refusal(probe, core_probe) is not None:
+        return []  # an actor from before the phases were logged, or no attribution
     own = set(split_events(events, probe, core_probe)[0])
     return [
         {k: round(v / 1e6, 3) if v >= 0 else None for k, v in ph.items()}

@@ -15,6 +15,11 @@ outranks it, so a loop stall that probe shared is the ``core``'s (the host took 
 or kernel code ran there without yielding; ``ServicePlan.loop_cpu`` keeps our other
 processes off the core, so it is none of theirs). Only what neither probe saw is ``own``.
 
+Both probes must run under a real-time policy: one left to the normal scheduler stalls often
+on a loaded core by itself, and its stalls would pass for the host's. Each probe reports the
+policy it got (``policy``), and attribution is refused when one did not get SCHED_FIFO.
+Every split comes with how many matches chance alone would give (``*_by_chance_expected``).
+
 Times are CLOCK_MONOTONIC nanoseconds (``time.perf_counter_ns`` on Linux), which every
 process on the machine shares. An event is ``(start_ns, duration_ns)``: for a late cycle,
 from when it should have started to when it did.
@@ -94,7 +99,19 @@ def _record(buf: mp.Array, count: mp.Value, start: int, length: int) -> None:  #
     count.value = i + 1
 
 
+REALTIME_POLICIES = {"SCHED_FIFO", "SCHED_RR"}
+
+
+def policy_name(code: int) -> str:
+    """``os.sched_getscheduler``'s number as its name (SCHED_FIFO, SCHED_OTHER, ...)."""
+    for name in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE"):
+        if getattr(os, name, None) == code:
+            return name
+    return f"policy {code}"
+
+
 def _probe_main(
+    policy: mp.Value,  # type: ignore[valid-type]
     buf: mp.Array,  # type: ignore[valid-type]
     count: mp.Value,  # type: ignore[valid-type]
     steal_buf: mp.Array,  # type: ignore[valid-type]
@@ -111,6 +128,8 @@ def _probe_main(
     from ppor.clock import set_realtime_priority
 
     set_realtime_priority(priority)
+    with contextlib.suppress(AttributeError, OSError):
+        policy.value = os.sched_getscheduler(0)  # what it got, not what it asked for
     steal = StealCounter(watch_cpu) if watch_cpu >= 0 else None
     stolen = steal.read() if steal is not None else None
     ready.set()
@@ -151,9 +170,16 @@ class StallProbe:
     dropped: int = 0  # stalls and steals beyond ``capacity`` (counted, not kept)
     started_ns: int = 0  # when the probe was up, and when it stopped (perf_counter_ns)
     stopped_ns: int = 0
+    policy: str = ""  # the scheduling policy the probe process got ("" until it ran)
+
+    @property
+    def realtime(self) -> bool:
+        """Whether the probe ran under a real-time policy, so that its stalls are the host's."""
+        return self.policy in REALTIME_POLICIES
 
     def __enter__(self) -> StallProbe:
         ctx = mp.get_context("spawn")
+        self._policy = ctx.Value("q", -1, lock=False)
         self._buf = ctx.Array("q", 2 * self.capacity, lock=False)
         self._count = ctx.Value("q", 0, lock=False)
         self._steal_buf = ctx.Array("q", 2 * self.capacity, lock=False)
@@ -161,9 +187,9 @@ class StallProbe:
         self._stop = ctx.Event()
         ready = ctx.Event()
         watch = -1 if self.watch_cpu is None else self.watch_cpu
-        args = (self._buf, self._count, self._steal_buf, self._steal_count, self._stop, ready,
-                self.priority, round(self.period_s * 1e9), round(self.threshold_s * 1e9),
-                watch)  # fmt: skip
+        args = (self._policy, self._buf, self._count, self._steal_buf, self._steal_count,
+                self._stop, ready, self.priority, round(self.period_s * 1e9),
+                round(self.threshold_s * 1e9), watch)  # fmt: skip
         self._proc = ctx.Process(target=_probe_main, args=args, name="ppor-stall-probe")
         self._proc.daemon = True
         self._proc.start()
@@ -173,6 +199,7 @@ class StallProbe:
         if not ready.wait(30.0):
             self._proc.kill()
             raise PporError("the stall probe process did not start")
+        self.policy = policy_name(int(self._policy.value)) if self._policy.value >= 0 else "unknown"
         self.started_ns = time.perf_counter_ns()
         return self
 
@@ -221,9 +248,27 @@ def attribution_report(
     With ``core_probe``, a probe on the loop's own core at a priority above the loop's, an
     event the other core's probe missed but that one shared is ``core``: every task on the
     loop's core woke late together, which the loop's code cannot do to a task that outranks
-    it (the host took that one core, or the kernel ran code there that does not yield)."""
-    own, host, core = split_events(events, probe, core_probe)
+    it (the host took that one core, or the kernel ran code there that does not yield).
+
+    Each split comes with the matches chance alone would give (``_by_chance_expected``).
+    A probe that did not run real-time refuses the split: every count is None, and
+    ``{name}_attribution_refused`` says why."""
+    refused = refusal(probe, core_probe)
     t0 = probe.started_ns if origin_ns is None else origin_ns
+    policies = {f"{name}_probe_policy": probe.policy}
+    if core_probe is not None:
+        policies[f"{name}_core_probe_policy"] = core_probe.policy
+    if refused is not None:
+        split = ["own", "host", "host_by_steal", "host_by_chance_expected"]
+        split += ["core", "core_by_chance_expected"] if core_probe is not None else []
+        split += ["own_in_gc"] if gc_pauses is not None else []
+        return {
+            **policies,
+            f"{name}_attribution_refused": refused,
+            **{f"{name}_{k}": None for k in split},
+            f"{name}_own_events_ms": [_ms_event(e, t0) for e in events],
+        }
+    own, host, core = split_events(events, probe, core_probe)
     core_fields: dict = {}
     if core_probe is not None:
         chance = chance_coincidences(own + [e for e, _ in core], core_probe)
@@ -238,16 +283,48 @@ def attribution_report(
     if gc_pauses is not None:
         gc_fields = {f"{name}_own_in_gc": len(attribute(own, gc_pauses, window_ns=0)[1])}
     return {
+        **policies,
         **core_fields,
         **gc_fields,
         f"{name}_own": len(own),
         f"{name}_host": len(host),
         f"{name}_host_by_steal": sum(kind == "steal" for _, kind, _ in host),
+        f"{name}_host_by_chance_expected": round(host_by_chance(events, probe), 3),
         f"{name}_own_events_ms": [_ms_event(e, t0) for e in own],
         f"{name}_host_evidence_ms": [
             {"loop": _ms_event(e, t0), kind: _ms_event(p, t0)} for e, kind, p in host
         ],
     }
+
+
+def unaccounted(name: str, fields: dict, total: int) -> str | None:
+    """Why ``attribution_report``'s split does not add up to the loop's own count of
+    ``name`` (own + host + core, or the events logged where attribution was refused), or
+    None when it does. A bench fails on it: a missing event log or a ring that overflowed
+    would otherwise undercount ``own`` silently."""
+    if fields.get(f"{name}_attribution_refused"):
+        split, what = len(fields[f"{name}_own_events_ms"]), "logged"
+    else:
+        split = fields[f"{name}_own"] + fields[f"{name}_host"] + (fields.get(f"{name}_core") or 0)
+        what = "attributed (own + host + core)"
+    if split == total:
+        return None
+    ring = f"; the loop logs only its latest {EVENT_RING}" if total > EVENT_RING else ""
+    return f"{split} {name} {what}, but the loop counted {total}{ring}"
+
+
+EVENT_RING = 256  # overrun events each loop keeps (clock._CycleRecorder, actor.loop.ActorLoop)
+
+
+def refusal(probe: StallProbe, core_probe: StallProbe | None = None) -> str | None:
+    """Why the probes' stalls cannot attribute anything (a probe not real-time), or None."""
+    for what, p in (("the other core's probe", probe), ("the loop core's probe", core_probe)):
+        if p is not None and not p.realtime:
+            return (
+                f"{what} ran under {p.policy or 'an unknown policy'}, not SCHED_FIFO: its "
+                "stalls would be its own scheduling, not the host's (needs CAP_SYS_NICE)"
+            )
+    return None
 
 
 def split_events(
@@ -265,13 +342,28 @@ def split_events(
 def chance_coincidences(
     events: list[Event], probe: StallProbe, window_ns: int = WINDOW_NS
 ) -> float:
-    """How many of ``events`` would meet one of the probe's stalls by chance: each event's
-    widened span times the probe's stall rate (stalls spread evenly over its run)."""
+    """How many of ``events`` would meet one of the probe's stalls by chance."""
+    return chance_meetings(events, probe.stalls, probe.stopped_ns - probe.started_ns, window_ns)
+
+
+def host_by_chance(events: list[Event], probe: StallProbe, window_ns: int = WINDOW_NS) -> float:
+    """How many of ``events`` would be matched as the host's by chance: each meets the other
+    core's probe stalls, or the loop core's steal events, at their rates over the run."""
     span = probe.stopped_ns - probe.started_ns
-    if span <= 0 or not probe.stalls:
+    return chance_meetings(events, probe.stalls, span, window_ns) + chance_meetings(
+        events, probe.steals, span, window_ns
+    )
+
+
+def chance_meetings(
+    events: list[Event], stalls: list[Event], span_ns: int, window_ns: int = WINDOW_NS
+) -> float:
+    """How many of ``events`` would meet one of ``stalls`` by chance: each event's widened
+    span times the stalls' rate (spread evenly over ``span_ns``)."""
+    if span_ns <= 0 or not stalls:
         return 0.0
-    rate = len(probe.stalls) / span
-    mean = sum(d for _, d in probe.stalls) / len(probe.stalls)
+    rate = len(stalls) / span_ns
+    mean = sum(d for _, d in stalls) / len(stalls)
     return sum((d + mean + 2 * window_ns) * rate for _, d in events)
 
 
@@ -282,6 +374,7 @@ def probe_summary(probe: StallProbe, over_ms: float = 20.0) -> dict:
         "probe_stalls": len(probe.stalls) + probe.dropped,
         f"probe_stalls_over_{over_ms:g}ms": len(big),
         "probe_stall_max_ms": round(max((d for _, d in probe.stalls), default=0) / 1e6, 3),
+        "probe_policy": probe.policy,
         "loop_core_steal_ms": round(sum(d for _, d in probe.steals) / 1e6, 3)
         if probe.watch_cpu is not None
         else None,

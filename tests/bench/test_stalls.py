@@ -13,8 +13,15 @@ import time
 
 import pytest
 
-from ppor.bench.stalls import StallProbe, StealCounter, attribute, attribution_report
+from ppor.bench.stalls import (
+    StallProbe,
+    StealCounter,
+    attribute,
+    attribution_report,
+    unaccounted,
+)
 from ppor.clock import RealtimeClock
+from ppor.errors import PporError
 from ppor.finite_json import json_line
 
 MS = 1_000_000
@@ -36,10 +43,10 @@ def test_a_stall_seen_by_both_is_host_and_one_seen_only_by_the_loop_is_own() -> 
 
 
 def test_a_stall_met_only_by_the_loop_cores_steal_is_host_with_that_evidence() -> None:
-    probe = StallProbe(watch_cpu=0)
+    probe = StallProbe(watch_cpu=0, policy="SCHED_FIFO")
     probe.stalls = [(1000 * MS, 30 * MS)]
     probe.steals = [(2000 * MS, 10 * MS)]  # the counter moved by one 10 ms tick
-    probe.started_ns = 0
+    probe.started_ns, probe.stopped_ns = 0, 10_000 * MS
     events = [(1005 * MS, 8 * MS), (2003 * MS, 6 * MS), (3000 * MS, 6 * MS)]
     own, host = probe.explain(events)
     assert own == [events[2]]
@@ -47,6 +54,14 @@ def test_a_stall_met_only_by_the_loop_cores_steal_is_host_with_that_evidence() -
     rep = attribution_report("overruns", events, probe)
     assert (rep["overruns_own"], rep["overruns_host"], rep["overruns_host_by_steal"]) == (1, 2, 1)
     assert rep["overruns_host_evidence_ms"][1] == {"loop": [2003.0, 6.0], "steal": [2000.0, 10.0]}
+    # by chance, in 10 s: each of the 3 events spans its length + the stall's + 2 x 5 ms of
+    # one 30 ms probe stall and of one 10 ms steal
+    spans = sum(d for _, d in events) / MS
+    expected = (spans + 3 * (30 + 10)) / 10_000 + (spans + 3 * (10 + 10)) / 10_000
+    assert rep["overruns_host_by_chance_expected"] == round(expected, 3)
+    assert rep["overruns_probe_policy"] == "SCHED_FIFO"
+    assert unaccounted("overruns", rep, 3) is None
+    assert "2 overruns attributed" in unaccounted("overruns", {**rep, "overruns_own": 0}, 3)
     # a collection overlapping the own one explains it (it stays ours)
     gc_pauses = [(2999 * MS, 3 * MS)]
     assert (
@@ -99,8 +114,11 @@ def test_realtime_clock_logs_each_overrun_with_its_lateness() -> None:
     clock.wait_next()
     clock.wait_next()
     events = clock.overrun_events()
-    assert clock.overruns == 1 and len(events) == 1
-    assert 15 * MS < events[0][1] < 200 * MS
+    # the long cycle is logged, at least 20 ms late; a loaded machine may add late wake-ups,
+    # each past the rule's tolerance too
+    assert clock.overruns == len(events) >= 1
+    assert max(d for _, d in events) >= 20 * MS
+    assert all(d > clock.rule.tolerance_ns for _, d in events)
 
 
 def test_benchmarks_print_null_not_nan() -> None:
@@ -135,9 +153,9 @@ def test_a_command_gap_overlapping_a_late_packet_is_the_emulators() -> None:
 def test_a_stall_the_loop_cores_probe_shared_is_the_cores() -> None:
     """A stall the other core's probe missed but the loop core's own probe shared is the
     core's: both woke late together. The rest stays own."""
-    probe = StallProbe(watch_cpu=0)
+    probe = StallProbe(watch_cpu=0, policy="SCHED_FIFO")
     probe.stalls, probe.steals, probe.started_ns = [(1000 * MS, 30 * MS)], [], 0
-    core = StallProbe(cpu=0, priority=11)
+    core = StallProbe(cpu=0, priority=11, policy="SCHED_FIFO")
     core.stalls, core.started_ns, core.stopped_ns = [(2000 * MS, 9 * MS)], 0, 10_000 * MS
     events = [(1005 * MS, 8 * MS), (1995 * MS, 6 * MS), (3000 * MS, 6 * MS)]
     rep = attribution_report("overruns", events, probe, core_probe=core)
@@ -186,12 +204,60 @@ def test_a_loop_cannot_delay_the_probe_that_outranks_it_on_its_core() -> None:
 def test_the_service_bench_gives_the_phases_of_own_overruns_only() -> None:
     from ppor.bench.service import own_phases
 
-    probe = StallProbe()
+    probe = StallProbe(policy="SCHED_FIFO")
     probe.stalls, probe.steals = [(1000 * MS, 30 * MS)], []
-    core = StallProbe(cpu=0, priority=11)
+    core = StallProbe(cpu=0, priority=11, policy="SCHED_FIFO")
     core.stalls = [(2000 * MS, 9 * MS)]
     events = [(1005 * MS, 45 * MS), (1995 * MS, 46 * MS), (3000 * MS, 44 * MS)]
     phases = [{"env": 44 * MS, "clock_late": k * MS} for k in (5, 6, 0)]
     assert own_phases(events, phases, probe, core) == [{"env": 44.0, "clock_late": 0.0}]
     assert len(own_phases(events, phases, probe)) == 2  # no core probe: the core one is own
     assert own_phases(events, phases[:2], probe, core) == []  # an actor without phases
+    core.policy = "SCHED_OTHER"
+    assert own_phases(events, phases, probe, core) == []  # no attribution, no phases
+
+
+def test_a_probe_not_real_time_refuses_to_attribute() -> None:
+    """A probe left to the normal scheduler stalls by itself on a loaded core: its stalls
+    would pass for the host's, so nothing is split, and the report says why."""
+    probe = StallProbe(policy="SCHED_OTHER")
+    probe.stalls, probe.steals, probe.started_ns = [(1000 * MS, 30 * MS)], [], 0
+    events = [(1005 * MS, 8 * MS), (3000 * MS, 6 * MS)]
+    rep = attribution_report("overruns", events, probe, gc_pauses=[])
+    assert "SCHED_OTHER" in rep["overruns_attribution_refused"]
+    assert rep["overruns_own"] is rep["overruns_host"] is rep["overruns_own_in_gc"] is None
+    assert len(rep["overruns_own_events_ms"]) == 2  # every event, unsplit
+    assert unaccounted("overruns", rep, 2) is None
+    assert "but the loop counted 300" in unaccounted("overruns", rep, 300)
+    assert "latest 256" in unaccounted("overruns", rep, 300)
+    fifo = StallProbe(policy="SCHED_FIFO")
+    fifo.stalls = probe.stalls
+    core = StallProbe(policy="SCHED_OTHER")
+    rep = attribution_report("overruns", events, fifo, core_probe=core)
+    assert "loop core's probe" in rep["overruns_attribution_refused"]
+    assert rep["overruns_core"] is None
+
+
+def test_the_probe_reports_the_policy_it_got() -> None:
+    with StallProbe(priority=0) as off:  # asks for none: the normal scheduler
+        pass
+    assert off.policy == "SCHED_OTHER" and not off.realtime
+    assert attribution_report("overruns", [], off)["overruns_own"] is None
+    if not _can_fifo():
+        pytest.skip("needs SCHED_FIFO (CAP_SYS_NICE)")
+    with StallProbe(priority=1) as fifo:
+        pass
+    assert fifo.policy == "SCHED_FIFO" and fifo.realtime
+
+
+def test_a_missing_actor_record_is_an_error_not_0_overruns(tmp_path) -> None:
+    from ppor.bench.service import actor_record
+
+    with pytest.raises(PporError, match="no readable actor-a0.json"):
+        actor_record(tmp_path, "a0")
+    (tmp_path / "actor-a0.json").write_text(json.dumps({"stats": {"overruns": 3}}))
+    with pytest.raises(PporError, match="no overrun events"):
+        actor_record(tmp_path, "a0")
+    doc = {"stats": {"overruns": 1}, "overrun_events_ns": [[5, 6]]}
+    (tmp_path / "actor-a0.json").write_text(json.dumps(doc))
+    assert actor_record(tmp_path, "a0") == doc
