@@ -36,6 +36,9 @@ def experiment(
         None, help="variant whose final return is the threshold (default ppo10, or the first)"
     ),
     report_only: bool = typer.Option(False, help="only summarise runs already in --out"),
+    levels: str = typer.Option(
+        "", help="also report the transitions to each of these returns, e.g. 250,300"
+    ),
 ) -> None:
     """Run PPO-10, PPO-30 and PPO-replay for several seeds; write curves.png and results.md."""
     from ppor.experiments.report import write_report
@@ -54,7 +57,11 @@ def experiment(
     else:
         out.mkdir(parents=True, exist_ok=True)
         run_all(env, specs, ss, steps, out, jobs)
-    _, md = write_report(out, vs, ss, steps, at_steps, threshold, reference)
+    try:
+        level_list = [float(x) for x in levels.split(",") if x.strip()]
+    except ValueError:
+        raise PporError(f"--levels takes returns like 250,300, got {levels!r}") from None
+    _, md = write_report(out, vs, ss, steps, at_steps, threshold, reference, level_list)
     print(md)
     print(f"curves: {out / 'curves.png'}  table: {out / 'results.md'}")
 

@@ -69,6 +69,23 @@ def curve_steps_to(curve: np.ndarray, grid: np.ndarray, threshold: float) -> flo
     return float(grid[hit[0]]) if hit.size else float("nan")
 
 
+def compute_cost(rows: list[dict[str, float]]) -> dict[str, float]:
+    """What a run's learning cost, from its last row: gradient steps of the policy and of the
+    value function per transition, and the learner's seconds per 1000 transitions (NaN for
+    a run that does not log them, such as a peer's)."""
+    nan = float("nan")
+    if not rows:
+        return {"policy_steps_per_transition": nan, "value_steps_per_transition": nan,
+                "learn_s_per_1000": nan}  # fmt: skip
+    last = rows[-1]
+    n = max(last["steps"], 1.0)
+    return {
+        "policy_steps_per_transition": last.get("policy_steps", nan) / n,
+        "value_steps_per_transition": last.get("value_steps", nan) / n,
+        "learn_s_per_1000": 1000.0 * last.get("learn_s", nan) / n,
+    }
+
+
 def summarise(
     out: Path,
     variants: list[str],
@@ -77,6 +94,7 @@ def summarise(
     threshold: float | None,
     reference: str | None = None,
     steps: int | None = None,
+    levels: list[float] | None = None,
 ) -> dict:
     """Returns at ``at``, and the transitions to the threshold: the return the reference
     variant (PPO-10 unless told) ends at, per seed and on the seeds' mean curve."""
@@ -91,7 +109,7 @@ def summarise(
         threshold = float(np.mean(finals)) if finals else float("nan")
     last = steps or max((r[-1]["steps"] for v in runs.values() for r in v.values() if r), default=1)
     grid = curve_grid(last)
-    table: dict = {"threshold": threshold, "reference": ref, "variants": {}}
+    table: dict = {"threshold": threshold, "reference": ref, "levels": levels or [], "variants": {}}
     for v in variants:
         entry: dict = {"at": {}, "steps_to_threshold": {}}
         for step in at:
@@ -110,6 +128,17 @@ def summarise(
         succ = [steps_to_reach(r, "success_rate_100", SUCCESS) for r in runs[v].values()]
         if any(math.isfinite(x) for x in succ):
             entry["steps_to_success"] = _reached(succ)
+        entry["levels"] = {
+            f"{level:g}": {
+                "curve": curve_steps_to(curve, grid, level),
+                **_reached([steps_to_reach(r, "mean_return_100", level) for r in runs[v].values()]),
+            }
+            for level in levels or []
+        }
+        costs = [compute_cost(r) for r in runs[v].values() if r]
+        entry["compute"] = {
+            k: _mean_std([c[k] for c in costs])[0] for k in compute_cost([]) if costs
+        }
         table["variants"][v] = entry
     ref_steps = table["variants"][ref]["curve_steps_to_threshold"]
     for e in table["variants"].values():
@@ -149,6 +178,37 @@ def markdown(table: dict, at: list[int]) -> str:
         cells.append(f"{sp:.2f}×" if math.isfinite(sp) else "n/a")
         if has_success:
             cells.append(_reach_cell(e.get("steps_to_success")))
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n" + _levels_markdown(table) + _compute_markdown(table)
+
+
+def _levels_markdown(table: dict) -> str:
+    """Transitions until the seeds' mean curve reaches each level (per seed in brackets)."""
+    levels = table.get("levels") or []
+    if not levels:
+        return ""
+    head = [f"to {level:g}" for level in levels]
+    lines = ["", "Transitions until the mean curve reaches a return (mean of the seeds that "
+             "reached it, and how many did):", "",
+             "| variant | " + " | ".join(head) + " |", "|---" * (len(head) + 1) + "|"]  # fmt: skip
+    for v, e in table["variants"].items():
+        cells = []
+        for level in levels:
+            st = e["levels"][f"{level:g}"]
+            curve = f"{st['curve'] / 1000:.0f}k" if math.isfinite(st["curve"]) else "not reached"
+            cells.append(f"{curve} ({_reach_cell(st)})")
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _compute_markdown(table: dict) -> str:
+    """What each variant's learning cost per transition (means over seeds)."""
+    lines = ["", "| variant | policy steps / transition | value steps / transition | "
+             "learner s / 1000 transitions |", "|---|---|---|---|"]  # fmt: skip
+    for v, e in table["variants"].items():
+        c = e.get("compute") or {}
+        vals = [c.get(k, float("nan")) for k in compute_cost([])]
+        cells = [f"{x:.2f}" if math.isfinite(x) else "n/a" for x in vals]
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -247,9 +307,9 @@ def plot_runs(out: Path, variants: list[str], seeds: list[int], steps: int, path
 
 def write_report(
     out: Path, variants: list[str], seeds: list[int], steps: int, at: list[int],
-    threshold: float | None, reference: str | None = None,
+    threshold: float | None, reference: str | None = None, levels: list[float] | None = None,
 ) -> tuple[dict, str]:  # fmt: skip
-    table = summarise(out, variants, seeds, at, threshold, reference, steps)
+    table = summarise(out, variants, seeds, at, threshold, reference, steps, levels)
     md = markdown(table, at)
     (out / "results.json").write_text(json_text(table) + "\n")
     (out / "results.md").write_text(md)

@@ -19,7 +19,11 @@ PROGRESS_FIELDS = [
     "explained_variance", "off_policy_loss", "off_value_loss", "off_approx_kl",
     "off_clip_fraction", "ess_frac_policy", "ess_frac_value", "off_epochs_run", "log_std",
     "lr", "reward_scale", "recompute_ms", "iteration_s", "steps_per_s", "wall_s",
+    "policy_steps", "value_steps", "learn_s",
 ]  # fmt: skip
+# What learning cost, cumulative over the run: gradient steps of the policy (actor) and of the
+# value function (critics), and the learner's own seconds, collection left out.
+COMPUTE_FIELDS = ("policy_steps", "value_steps", "learn_s")
 # batch_digest: OnPolicyBatch.rows_digest of the batch learnt from; opt_steps: Adam's steps
 # of the policy group after the iteration (both for bench chaos's audit of a resume)
 SERVICE_FIELDS = [
@@ -38,6 +42,8 @@ class ProgressLog:
         self.fields = PROGRESS_FIELDS + list(extra_fields or [])
         path = Path(out) / "progress.csv"
         new = not append or not path.exists()
+        if not new:
+            _widen(path, self.fields)
         self._fh = open(path, "w" if new else "a", newline="")
         self._csv = csv.DictWriter(self._fh, fieldnames=self.fields, extrasaction="ignore")
         if new:
@@ -61,6 +67,21 @@ class ProgressLog:
 
     def __exit__(self, *exc: type[BaseException] | BaseException | TracebackType | None) -> None:
         self.close()
+
+
+def _widen(path: Path, fields: list[str]) -> None:
+    """Give a resumed run's file, written before a column was added, today's header (its
+    rows keep their values; the new columns are empty in them)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+        fh.seek(0)
+        header = next(csv.reader(fh), [])
+    if header == fields:
+        return
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=fields, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
 
 
 def _fmt(v: Any) -> Any:

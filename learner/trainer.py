@@ -100,6 +100,7 @@ class Trainer:
         self._build(obs_dim, act_dim)
         self.iteration = 0
         self.wall_offset = 0.0
+        self.learn_s = 0.0  # the learner's own seconds over every session of the run
         self._run_start: float | None = None
         if resume:
             self._resume()
@@ -139,6 +140,7 @@ class Trainer:
             "recent_success": [-1.0 if e.success is None else e.success for e in c.episodes],
             "collector_rng": c.rng.bit_generator.state,
             "wall_s": self.wall_s(),
+            "learn_s": self.learn_s,
             "spec": self.spec.to_dict(),
         }
 
@@ -160,6 +162,7 @@ class Trainer:
         # The env's episode in progress at save time is not restorable: start a fresh one.
         c._reset_seed = self.spec.seed + 1000 * self.iteration
         self.wall_offset = float(st["wall_s"])
+        self.learn_s = float(st.get("learn_s", 0.0))
 
     def save(self) -> None:
         save_checkpoint(self.out / self.CHECKPOINT, self.state())
@@ -174,7 +177,15 @@ class Trainer:
     def _iterate(self, n: int, progress_frac: float) -> dict[str, float]:
         """Collect ``n`` transitions and learn from them; the iteration's statistics."""
         batch, _ = self.collector.collect(n, policy_version=self.iteration)
-        return self.variant.iterate(batch, progress_frac)
+        t0 = time.perf_counter()
+        stats = self.variant.iterate(batch, progress_frac)
+        self.learn_s += time.perf_counter() - t0
+        return stats
+
+    def gradient_steps(self) -> tuple[int, int]:
+        """Gradient steps so far of the policy and of the value function."""
+        policy, value = self.variant.updater.opt.steps
+        return policy, value
 
     def run(self, progress: ProgressFn | None = None) -> list[dict[str, float]]:
         """Iterate until ``total_steps``; write CSV, TensorBoard and checkpoints as it goes."""
@@ -201,6 +212,8 @@ class Trainer:
                     "wall_s": self.wall_s(),
                     **stats,
                 }
+                row["policy_steps"], row["value_steps"] = self.gradient_steps()
+                row["learn_s"] = self.learn_s
                 log.write(row)
                 rows.append(row)
                 self.save()

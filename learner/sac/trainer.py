@@ -11,6 +11,7 @@ critics, the temperature, the optimisers' moments, the replay's stored rows and 
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,11 @@ class SACTrainer(Trainer):
     def _learner_state(self) -> dict[str, Any]:
         return {"variant": self.variant.state_dict(), "buffer": self.variant.replay.state_dict()}
 
+    def gradient_steps(self) -> tuple[int, int]:
+        """Each gradient step trains the actor and both critics once."""
+        n = self.variant.updater.updates
+        return n, n
+
     def _load_learner_state(self, st: dict[str, Any]) -> None:
         self.variant.load_state_dict(st["variant"])
         buf = {k: v.numpy() if hasattr(v, "numpy") else v for k, v in st["buffer"].items()}
@@ -59,7 +65,9 @@ class SACTrainer(Trainer):
             )
             t = c.total_steps
             if t > cfg.learning_starts and t % cfg.train_freq == 0:
+                t0 = time.perf_counter()
                 learner.train(cfg.gradient_steps)
+                self.learn_s += time.perf_counter() - t0
         stats = learner.updater.take_stats()
         stats.update(
             lr=cfg.lr,

@@ -52,6 +52,15 @@ def test_replay_stage_runs_and_resume_continues(tmp_path) -> None:
         assert r["replay_size"] <= 1200 and np.isfinite(r["off_value_loss"])
         assert r["recompute_ms"] > 0.0
     assert rows[-1]["replay_size"] == 1200
+    # what learning cost: each iteration's on-policy minibatches train both networks, each
+    # off-policy epoch one value and one policy step per minibatch
+    per_epoch = cfg.minibatches_per_off_epoch
+    steps = np.cumsum([4 * 10 + int(r["off_epochs_run"]) * per_epoch for r in rows])
+    assert [r["policy_steps"] for r in rows] == list(steps)
+    assert [r["value_steps"] for r in rows] == list(steps)
+    learn = [r["learn_s"] for r in rows]
+    assert all(0 < a < b for a, b in zip(learn, learn[1:], strict=False))
+    assert learn[-1] < rows[-1]["wall_s"]
     # the value fit improves as the critic learns the task's scale
     assert rows[-1]["value_loss"] < rows[0]["value_loss"]
     resumed = Trainer(dataclasses.replace(spec, total_steps=2800), resume=True)
@@ -59,6 +68,21 @@ def test_replay_stage_runs_and_resume_continues(tmp_path) -> None:
     more = resumed.run()
     assert [r["iteration"] for r in more] == [6, 7]
     assert len(read_csv(out / "progress.csv")) == 7
+    assert more[0]["learn_s"] > learn[-1] and more[0]["policy_steps"] > steps[-1]
+
+
+def test_a_resumed_log_from_before_the_compute_columns_gets_them(tmp_path) -> None:
+    from ppor.learner.progress import COMPUTE_FIELDS, PROGRESS_FIELDS, ProgressLog
+
+    old = [f for f in PROGRESS_FIELDS if f not in COMPUTE_FIELDS]
+    path = tmp_path / "progress.csv"
+    path.write_text(",".join(old) + "\n" + ",".join(str(i) for i in range(len(old))) + "\n")
+    with ProgressLog(tmp_path, append=True) as log:
+        log.write({"steps": 99, "iteration": 2, "learn_s": 1.5})
+    rows = read_csv(path)
+    assert list(rows[0]) == PROGRESS_FIELDS
+    assert rows[0]["steps"] == "1" and rows[0]["learn_s"] == ""
+    assert rows[1]["steps"] == "99" and rows[1]["learn_s"] == "1.5"
 
 
 def test_existing_run_is_not_overwritten(tmp_path) -> None:
