@@ -4,8 +4,8 @@ results.json that strict JSON parsers read (a figure that could not be measured 
 from __future__ import annotations
 
 import csv
-import math
 import json
+import math
 from pathlib import Path
 
 from ppor.experiments.report import write_report
