@@ -92,6 +92,12 @@ KNOBS: tuple[Knob, ...] = (
     Knob("batch_size", "int", "on-policy batch size (sac: transitions per progress row)", min=1),
     Knob("minibatch_size", "int", "minibatch size (sac: samples per gradient step)", min=1),
     Knob("buffer_size", "int", "replay capacity in transitions", min=1),
+    Knob(
+        "off_value_minibatches",
+        "int",
+        "value steps per off-policy epoch (default: as many as its policy steps)",
+        min=1,
+    ),
     Knob("lr", "float", "Adam learning rate"),
     Knob("lr_schedule", "str", "learning-rate schedule: constant, or linear (to 0 at the end)"),
     Knob("adam_eps", "float", "Adam epsilon (baselines 1e-5, torch 1e-8)"),
@@ -111,6 +117,12 @@ KNOBS: tuple[Knob, ...] = (
     Knob("recompute.traj_horizon", "int", "steps in the value sampler's trajectory ratio", min=1),
     Knob("recompute.traj_clip", "float|off", "upper truncation of the trajectory ratio, or off"),
     Knob("recompute.lambda_decay", "bool", "λ_i = λ^(i+1) by batch age"),
+    Knob(
+        "recompute.lambda_decay_every",
+        "int",
+        "λ-decay's age in steps of N transitions (default: one step per batch)",
+        min=1,
+    ),
     Knob("recompute.policy_rho_clip", "float|off", "cap of the policy sampler's ρ weights, or off"),
 )
 # The flags only SAC has; its fields of the same name as a PPO knob take that knob's flag.

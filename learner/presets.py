@@ -28,6 +28,10 @@ class PPOConfig:
     # batch_size // minibatch_size, so an off-policy epoch sees as many samples as an
     # on-policy epoch does. The paper leaves it open.
     off_minibatches: int | None = None
+    # Value steps in one off-policy epoch (None: as many as its policy steps). The value
+    # function learns from V-trace targets over the whole buffer, so it can take more steps
+    # than the policy for little risk (issue 21, hypothesis 2). Not in the paper.
+    off_value_minibatches: int | None = None
     buffer_size: int = 8000  # Tables I/II
     clip_range: float = 0.2  # Tables I/II
     # Clip of the value change per update, in the units of the (scaled) return; None: off.
@@ -63,6 +67,12 @@ class PPOConfig:
         if self.off_minibatches is not None:
             return self.off_minibatches
         return max(1, self.batch_size // self.minibatch_size)
+
+    @property
+    def value_minibatches_per_off_epoch(self) -> int:
+        if self.off_value_minibatches is not None:
+            return self.off_value_minibatches
+        return self.minibatches_per_off_epoch
 
     def build_agent(self, obs_dim: int, act_dim: int):  # -> Agent
         """A fresh agent of this configuration's architecture."""
@@ -100,6 +110,14 @@ class PPOConfig:
                 "policy-sampler ρ cap must be > 0",
             ),
             (0 <= self.gamma <= 1 and 0 <= self.lam <= 1, "gamma and lambda must be in [0, 1]"),
+            (
+                self.off_value_minibatches is None or self.off_value_minibatches >= 1,
+                "off-policy value minibatches must be >= 1",
+            ),
+            (
+                self.recompute.lambda_decay_every is None or self.recompute.lambda_decay_every >= 1,
+                "the λ-decay step must be >= 1 transition",
+            ),
             (self.recompute.rho_bar >= self.recompute.c_bar, "rho_bar must be >= c_bar"),
             (
                 self.recompute.traj_clip is None or self.recompute.traj_clip > 0,

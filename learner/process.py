@@ -294,7 +294,10 @@ class LearnerProcess(LearnerBus):
         if not skip_on:
             self.updates += self.cfg.on_epochs * (n_on // self.cfg.minibatch_size)
         if self.cfg.variant == "replay":
-            self.updates += 2 * int(stats["off_epochs_run"]) * self.cfg.minibatches_per_off_epoch
+            per_epoch = (
+                self.cfg.minibatches_per_off_epoch + self.cfg.value_minibatches_per_off_epoch
+            )
+            self.updates += int(stats["off_epochs_run"]) * per_epoch
         self.iteration += 1
         self.version += 1
         self.publish_weights(stage="final")

@@ -101,7 +101,7 @@ class LocalReplaySource:
         """Recompute everything for the current π_θ and V_w; returns the seconds it took."""
         snap = build_snapshot(
             self.buffer.flat(),
-            self.buffer.ages(),
+            self.buffer.ages(self.cfg.recompute.lambda_decay_every),
             lambda flat: evaluate_buffer(self.agent, flat),
             self.cfg.recompute,
             version,
@@ -149,15 +149,21 @@ def off_policy_stage(
     v_scale = source.weight_stats("value").mean_weight if cfg.bc_ir else 1.0
     p_scale = source.weight_stats("policy").mean_weight if cfg.bc_ir else 1.0
     epochs_run = 0
+    n_policy, n_value = cfg.minibatches_per_off_epoch, cfg.value_minibatches_per_off_epoch
     for _ in range(cfg.off_epochs):
         epoch_stats = StatAccumulator()
-        for _ in range(cfg.minibatches_per_off_epoch):
-            updater.step(
-                source.draw("value", cfg.minibatch_size), stats, policy=False, scale=v_scale
-            )
-            updater.step(
-                source.draw("policy", cfg.minibatch_size), epoch_stats, value=False, scale=p_scale
-            )
+        for i in range(max(n_policy, n_value)):
+            if i < n_value:
+                updater.step(
+                    source.draw("value", cfg.minibatch_size), stats, policy=False, scale=v_scale
+                )
+            if i < n_policy:
+                updater.step(
+                    source.draw("policy", cfg.minibatch_size),
+                    epoch_stats,
+                    value=False,
+                    scale=p_scale,
+                )
         stats.merge(epoch_stats)
         epochs_run += 1
         if cfg.off_target_kl is not None:

@@ -335,7 +335,7 @@ class ReplayServer:
             with self._lock:
                 if len(self.buffer) == 0:
                     continue
-                flat, ages = self.buffer.flat(), self.buffer.ages()
+                flat, ages = self.buffer.flat(), self.buffer.ages(rc.lambda_decay_every)
             try:
                 snap = build_snapshot(
                     flat, ages, partial(evaluate_buffer, self._agent), rc, w.version, scale

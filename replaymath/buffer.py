@@ -98,14 +98,19 @@ class ReplayBuffer:
             self._flat = Batch.concatenate(list(self._batches))
         return self._flat
 
-    def ages(self) -> np.ndarray:
-        """Per row, the age of its batch: 0 for the newest, k-1 for the oldest of k."""
+    def ages(self, every: int | None = None) -> np.ndarray:
+        """Per row, the age of its batch: 0 for the newest, k-1 for the oldest of k; with
+        ``every``, the transitions in the batches newer than its own, in units of ``every``."""
         if self._ages is None:
             k = len(self._batches)
             self._ages = np.concatenate(
                 [np.full(len(b), k - 1 - i, dtype=np.int64) for i, b in enumerate(self._batches)]
             )
-        return self._ages
+        if every is None:
+            return self._ages
+        sizes = np.array([len(b) for b in self._batches], dtype=np.float64)
+        newer = np.concatenate([np.cumsum(sizes[::-1])[::-1][1:], [0.0]])  # per batch
+        return np.repeat(newer, sizes.astype(np.int64)) / float(every)
 
     def clear(self) -> None:
         self._batches.clear()

@@ -43,6 +43,10 @@ class RecomputeConfig:
     traj_clip: float | None = 2.0
     # λ_i = λ^(i+1) for a batch of age i; off gives every batch the plain λ.
     lambda_decay: bool = True
+    # The age i of λ-decay in steps of this many transitions, counted from the newest row's
+    # batch (None: one step per batch). With smaller batches, one step per batch would decay
+    # λ over less data; a fixed step keeps its span (issue 21, hypothesis 1).
+    lambda_decay_every: int | None = None
     # Upper truncation of the policy sampler's weights ρ_t (None: none), which bounds the
     # share of the draws a single row can take. Not in the paper.
     policy_rho_clip: float | None = None
@@ -65,7 +69,7 @@ def recompute_from_meta(text: object) -> RecomputeConfig:
         raise ValueError(f"bad recompute settings: {text}")
     if cfg.rho_bar < cfg.c_bar:
         raise ValueError("bad recompute settings: rho_bar < c_bar")
-    for name in ("traj_horizon", "traj_clip", "policy_rho_clip"):
+    for name in ("traj_horizon", "traj_clip", "policy_rho_clip", "lambda_decay_every"):
         x = getattr(cfg, name)
         if x is not None and (not isinstance(x, (int, float)) or x <= 0):
             raise ValueError(f"bad recompute settings: {name}={x!r}")

@@ -29,6 +29,7 @@ NON_DEFAULT = {
     "max_grad_norm": "off", "obs_norm": False, "reward_scale": True, "log_std_min": "-1.5",
     "state_std": True, "bc_ir": True, "off_target_kl": "0.05", "gamma": 0.98, "lam": 0.9,
     "traj_horizon": 3, "traj_clip": "off", "lambda_decay": False, "policy_rho_clip": "2",
+    "off_value_minibatches": 5, "lambda_decay_every": 500,
 }  # fmt: skip
 
 
@@ -276,3 +277,33 @@ def test_the_study_presets_are_the_literal_ones_plus_the_chosen_knobs() -> None:
             literal, off_minibatches=10, reward_scale=True, log_std_min=-2.3, lr_schedule="linear"
         )
         assert literal.off_minibatches is None and not literal.reward_scale
+
+
+def test_off_value_minibatches_gives_the_critic_its_own_step_count() -> None:
+    """The off-policy stage takes ``off_value_minibatches`` value steps per epoch and
+    ``off_minibatches`` policy steps; by default as many of each, in the same order."""
+    from ppor.learner.variants import LocalReplaySource, off_policy_stage
+    from ppor.replaymath.buffer import ReplayBuffer
+
+    def stage(**over) -> list[int]:
+        torch.manual_seed(0)
+        cfg = dataclasses.replace(
+            get_preset("ur5-replay"), batch_size=200, minibatch_size=20, off_epochs=3,
+            off_minibatches=2, buffer_size=400, **over,
+        )  # fmt: skip
+        agent = Agent(13, 4)
+        buf = ReplayBuffer(cfg.buffer_size)
+        rng = np.random.default_rng(0)
+        from ppor.bench.common import synthetic_batch
+
+        for version in range(2):
+            buf.add(synthetic_batch(200, 13, 4, 50, rng, version))
+        source = LocalReplaySource(buf, agent, cfg, seed=1)
+        source.refresh()
+        updater = PPOUpdater(agent, cfg)
+        off_policy_stage(updater, source, cfg)
+        return updater.opt.steps
+
+    assert stage() == [6, 6]  # policy, value: 3 epochs x 2 each
+    assert stage(off_value_minibatches=7) == [6, 21]
+    assert stage(off_value_minibatches=1) == [6, 3]

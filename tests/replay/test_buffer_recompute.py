@@ -103,3 +103,25 @@ def test_lambda_decay_off_uses_plain_lambda() -> None:
         RecomputeConfig(lam=0.9, lambda_decay=False),
     )
     np.testing.assert_allclose(res.lambdas, 0.9)
+
+
+def test_lambda_decay_every_counts_the_age_in_transitions() -> None:
+    """Per row, the transitions newer than its batch in units of N: with batches of N it is
+    the batch age, with smaller batches λ decays over the same amount of data."""
+    rng = np.random.default_rng(3)
+    buf = ReplayBuffer(10_000)
+    for version, n in enumerate((400, 400, 400)):
+        buf.add(synthetic_batch(n, 3, 2, 50, rng, version))
+    assert np.array_equal(buf.ages(400), buf.ages())
+    small = ReplayBuffer(10_000)
+    for version, n in enumerate((300, 100, 200, 200)):
+        small.add(synthetic_batch(n, 3, 2, 50, rng, version))
+    ages = small.ages(400)
+    expected = np.repeat([500 / 400, 400 / 400, 200 / 400, 0.0], [300, 100, 200, 200])
+    assert np.allclose(ages, expected)
+    # the recompute's λ per row follows: λ^(1 + newer / N)
+    flat = small.flat()
+    v = rng.normal(size=len(flat))
+    cfg = RecomputeConfig(lam=0.9, lambda_decay_every=400)
+    res = recompute(flat, ages, flat.logp_mu, v, np.zeros(int(flat.seg_end.sum())), cfg)
+    assert np.allclose(res.lambdas, 0.9 ** (1.0 + expected))
