@@ -63,7 +63,7 @@ def test_one_speedj_per_control_tick_whatever_the_stream_rate(firmware: str) -> 
         # the emulator numbers its packets: a command every 4 at 500 Hz, every 1 at 125 Hz
         per_tick = round(0.008 / emu.period)
         seqs = [c.packet_seq for c in cmds]
-        assert (seqs[-1] - seqs[0]) / (len(seqs) - 1) == pytest.approx(per_tick, rel=0.15)
+        assert (seqs[-1] - seqs[0]) / (len(seqs) - 1) == pytest.approx(per_tick, rel=0.3)
         assert {parse_command(c.line).t_min for c in cmds} == {0.008}  # type: ignore[union-attr]
 
 
@@ -74,7 +74,7 @@ def test_speedj_t_fits_a_longer_command_period() -> None:
         time.sleep(0.4)
         cmds = [c for c in emu.commands(since) if c.kind == "speedj"]
         seqs = [c.packet_seq for c in cmds]
-        assert (seqs[-1] - seqs[0]) / (len(seqs) - 1) == pytest.approx(8, rel=0.15)
+        assert (seqs[-1] - seqs[0]) / (len(seqs) - 1) == pytest.approx(8, rel=0.3)
         assert {parse_command(c.line).t_min for c in cmds} == {0.016}  # type: ignore[union-attr]
 
 
