@@ -110,6 +110,9 @@ KNOBS: tuple[Knob, ...] = (
     Knob("reward_scale", "bool", "divide rewards by the running std of the return"),
     Knob("log_std_min", "float|off", "floor of the policy's log-std, or off", positive=False),
     Knob("state_std", "bool", "state-dependent log-std (a network head)"),
+    Knob(
+        "vf_hidden", "ints", "hidden widths of the value network: 256,256 (default: the policy's)"
+    ),
     Knob("bc_ir", "bool", "scale off-policy updates by the mean weight (BC-IR)"),
     Knob("off_target_kl", "float|off", "stop the off-policy stage once an epoch's KL exceeds this"),
     Knob("recompute.gamma", "float", "discount γ"),

@@ -39,6 +39,9 @@ class PPOConfig:
     vf_clip: float | None = 0.2
     max_grad_norm: float | None = 0.5  # Tables I/II, per network; None: no clipping
     hidden: tuple[int, ...] = (64, 64)
+    # The value network's widths (None: ``hidden``); SAC's critics are 256x256 (issue 21,
+    # hypothesis 2). Not in the paper.
+    vf_hidden: tuple[int, ...] | None = None
     # Running mean/std observation normalisation (baselines); the paper did not use it.
     obs_norm: bool = True
     # Divide rewards by the running std of the discounted return (VecNormalize's reward
@@ -78,7 +81,9 @@ class PPOConfig:
         """A fresh agent of this configuration's architecture."""
         from ppor.policy.networks import Agent
 
-        return Agent(obs_dim, act_dim, self.hidden, self.state_std, self.log_std_min)
+        return Agent(
+            obs_dim, act_dim, self.hidden, self.state_std, self.log_std_min, self.vf_hidden
+        )
 
     def validate(self) -> PPOConfig:
         """Refuse settings that cannot run, with the reason."""
@@ -139,6 +144,8 @@ class PPOConfig:
         d = dict(d)
         rc = RecomputeConfig(**d.pop("recompute", {}))
         d["hidden"] = tuple(d.get("hidden", (64, 64)))
+        if d.get("vf_hidden") is not None:
+            d["vf_hidden"] = tuple(d["vf_hidden"])
         return PPOConfig(recompute=rc, **d)
 
 

@@ -6,7 +6,8 @@ importing torch. The keys (``ARCH_KEYS``):
 - ``family``: ``ppo`` (absent: ppo), the Gaussian policy and value of ``policy.networks``
   (PPO and PPO with Replay), or ``sac``, the squashed actor of ``policy.sac_networks``;
 - ``hidden``: the widths, e.g. ``"64,64"``;
-- ppo only: ``state_std`` and ``log_std_min`` (absent: no floor);
+- ppo only: ``state_std``, ``log_std_min`` (absent: no floor) and ``vf_hidden``, the value
+  network's widths (absent: ``hidden``);
 - sac only: ``action_low`` and ``action_high``, the env Box the squashed action is scaled to
   (comma lists of floats), so the actor's action and the learner's stored one agree.
 """
@@ -18,7 +19,9 @@ from dataclasses import dataclass
 
 from ppor.protocol.messages import Weights
 
-ARCH_KEYS = ("family", "hidden", "state_std", "log_std_min", "action_low", "action_high")
+ARCH_KEYS = (
+    "family", "hidden", "state_std", "log_std_min", "action_low", "action_high", "vf_hidden",
+)  # fmt: skip
 FAMILIES = ("ppo", "sac")
 
 
@@ -32,6 +35,17 @@ class Architecture:
     log_std_min: float | None = None
     action_low: tuple[float, ...] = ()
     action_high: tuple[float, ...] = ()
+    vf_hidden: tuple[int, ...] | None = None  # ppo: the value network's, None: ``hidden``
+
+
+def _widths(text: str, key: str, version: int) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(x) for x in text.split(",") if x)
+    except ValueError:
+        raise ValueError(f"weights v{version}: bad {key} widths {text!r}") from None
+    if not widths or min(widths) < 1:
+        raise ValueError(f"weights v{version}: bad {key} widths {text!r}")
+    return widths
 
 
 def _float_list(text: object, key: str, version: int) -> tuple[float, ...]:
@@ -50,13 +64,7 @@ def architecture_of(w: Weights) -> Architecture:
     family = meta.get("family") or "ppo"
     if family not in FAMILIES:
         raise ValueError(f"weights v{v}: unknown family {family!r} (known: {FAMILIES})")
-    text = str(meta.get("hidden") or "64,64")
-    try:
-        hidden = tuple(int(x) for x in text.split(",") if x)
-    except ValueError:
-        raise ValueError(f"weights v{v}: bad hidden widths {text!r}") from None
-    if not hidden or min(hidden) < 1:
-        raise ValueError(f"weights v{v}: bad hidden widths {text!r}")
+    hidden = _widths(str(meta.get("hidden") or "64,64"), "hidden", v)
     if family == "sac":
         low = _float_list(meta.get("action_low") or "", "action_low", v)
         high = _float_list(meta.get("action_high") or "", "action_high", v)
@@ -67,4 +75,8 @@ def architecture_of(w: Weights) -> Architecture:
     if floor is not None and (type(floor) not in (int, float) or not math.isfinite(floor)):
         raise ValueError(f"weights v{v}: bad log_std_min {floor!r}")
     state_std = bool(meta.get("state_std", False))
-    return Architecture("ppo", hidden, state_std, None if floor is None else float(floor))
+    vf = meta.get("vf_hidden")
+    vf_hidden = None if vf is None else _widths(str(vf), "vf_hidden", v)
+    return Architecture(
+        "ppo", hidden, state_std, None if floor is None else float(floor), vf_hidden=vf_hidden
+    )

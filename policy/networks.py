@@ -149,14 +149,17 @@ class Agent(nn.Module):
         hidden: Sequence[int] = (64, 64),
         state_std: bool = False,
         log_std_min: float | None = None,
+        vf_hidden: Sequence[int] | None = None,
     ) -> None:
+        """``vf_hidden``: the value network's widths, when not the policy's ``hidden``."""
         super().__init__()
         self.obs_dim = obs_dim
         self.act_dim = act_dim
         self.hidden = tuple(int(h) for h in hidden)
+        self.vf_hidden = self.hidden if vf_hidden is None else tuple(int(h) for h in vf_hidden)
         self.normalizer = ObsNormalizer(obs_dim)
         self.pi = GaussianPolicy(obs_dim, act_dim, hidden, state_std, log_std_min)
-        self.v = ValueNet(obs_dim, hidden)
+        self.v = ValueNet(obs_dim, self.vf_hidden)
 
     @torch.no_grad()
     def act(

@@ -34,6 +34,8 @@ def agent_to_weights(agent: Agent, version: int, **meta: int | float | str | boo
     }
     if agent.pi.log_std_min is not None:
         arch["log_std_min"] = agent.pi.log_std_min
+    if agent.vf_hidden != agent.hidden:
+        arch["vf_hidden"] = ",".join(map(str, agent.vf_hidden))
     return Weights(
         version=version,
         obs_dim=agent.obs_dim,
@@ -88,7 +90,7 @@ def build_policy(arch: Architecture, obs_dim: int, act_dim: int) -> ActingPolicy
             )
         low, high = np.array(arch.action_low), np.array(arch.action_high)
         return SACActingPolicy(obs_dim, act_dim, arch.hidden, low, high)
-    return Agent(obs_dim, act_dim, arch.hidden, arch.state_std, arch.log_std_min)
+    return Agent(obs_dim, act_dim, arch.hidden, arch.state_std, arch.log_std_min, arch.vf_hidden)
 
 
 def load_weights(agent: ActingPolicy, w: Weights) -> None:

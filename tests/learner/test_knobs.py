@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -29,7 +30,7 @@ NON_DEFAULT = {
     "max_grad_norm": "off", "obs_norm": False, "reward_scale": True, "log_std_min": "-1.5",
     "state_std": True, "bc_ir": True, "off_target_kl": "0.05", "gamma": 0.98, "lam": 0.9,
     "traj_horizon": 3, "traj_clip": "off", "lambda_decay": False, "policy_rho_clip": "2",
-    "off_value_minibatches": 5, "lambda_decay_every": 500,
+    "off_value_minibatches": 5, "lambda_decay_every": 500, "vf_hidden": "256,256",
 }  # fmt: skip
 
 
@@ -307,3 +308,20 @@ def test_off_value_minibatches_gives_the_critic_its_own_step_count() -> None:
     assert stage() == [6, 6]  # policy, value: 3 epochs x 2 each
     assert stage(off_value_minibatches=7) == [6, 21]
     assert stage(off_value_minibatches=1) == [6, 3]
+
+
+def test_vf_hidden_widens_the_critic_and_travels_in_the_weights() -> None:
+    """The value network takes its own widths; a weights message names them, so the replay
+    server rebuilds the same critic for its recompute, and the policy is untouched."""
+    from ppor.policy.weights import agent_to_weights, weights_to_agent
+
+    _, cfg = build_config("ur5-sim", "replay", None, {"vf_hidden": "256x256"})
+    assert cfg.vf_hidden == (256, 256)
+    agent = cfg.build_agent(8, 2)
+    widths = [m.out_features for m in agent.v.net if isinstance(m, torch.nn.Linear)]
+    assert widths == [256, 256, 1] and agent.hidden == (64, 64)
+    copy = weights_to_agent(agent_to_weights(agent, 3))
+    obs = torch.randn(5, 8)
+    assert torch.equal(copy.v(copy.normalizer(obs)), agent.v(agent.normalizer(obs)))
+    # a config.json round trip keeps the widths
+    assert PPOConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))).vf_hidden == (256, 256)
