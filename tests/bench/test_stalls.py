@@ -143,7 +143,7 @@ def test_a_command_gap_overlapping_a_late_packet_is_the_emulators() -> None:
     stream = {
         # command gaps (start s, length s): one during a late packet, one with packets on time
         "gap_events_over_16ms": [[1.000, 0.020], [2.000, 0.018]],
-        "packet_gap_events_over_12ms": [[1.005, 0.014]],
+        "packet_gap_events_late": [[1.005, 0.014]],
     }
     assert _link_gaps(stream) == 1
     assert _link_gaps({"gap_events_over_16ms": [[1.0, 0.02]]}) == 1
