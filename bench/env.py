@@ -17,7 +17,13 @@ from typing import Any
 import numpy as np
 
 from ppor.bench.common import other_cpu, training_load
-from ppor.bench.stalls import StallProbe, attribution_report, probe_summary, unaccounted
+from ppor.bench.stalls import (
+    CORE_PROBE_THRESHOLD_S,
+    StallProbe,
+    attribution_report,
+    probe_summary,
+    unaccounted,
+)
 from ppor.errors import PporError
 
 ENVS = ("ur5-sim",)
@@ -105,7 +111,9 @@ def bench_realtime(
     loop_cpu: int | None = None,
 ) -> dict[str, Any]:
     """Cycle period, jitter and overruns of the wall-clock-paced env over one long episode,
-    paced under SCHED_FIFO at ``rt_priority`` like the actor (0: normal scheduling).
+    paced under SCHED_FIFO at ``rt_priority`` like the actor (0: normal scheduling), with
+    the stall probe on the other core and, under FIFO, one on the loop's core above it
+    (``bench service``'s pair: an overrun that one shares is the ``core``'s).
     ``overruns_unaccounted`` says why the split does not add up to the clock's count (then
     ``ppor bench env`` fails), else None."""
     from ppor.clock import GcPauses, clear_realtime_priority, freeze_heap, set_realtime_priority
@@ -115,7 +123,15 @@ def bench_realtime(
     actions = np.random.default_rng(seed).uniform(-1, 1, (cycles, 2)).astype(np.float32)
     env.reset()
     clock = env.unwrapped.clock
-    with StallProbe(priority=max(1, rt_priority), cpu=probe_cpu, watch_cpu=loop_cpu) as probe:
+    core = (
+        StallProbe(priority=rt_priority + 1, cpu=loop_cpu, threshold_s=CORE_PROBE_THRESHOLD_S)
+        if loop_cpu is not None and rt_priority > 0
+        else contextlib.nullcontext()
+    )
+    with (
+        StallProbe(priority=max(1, rt_priority), cpu=probe_cpu, watch_cpu=loop_cpu) as probe,
+        core as core_probe,
+    ):
         scheduling = set_realtime_priority(rt_priority)
         freeze_heap()  # as the actor does before its loop
         gc_pauses = GcPauses().install()
@@ -131,8 +147,9 @@ def bench_realtime(
                 clear_realtime_priority()
     env.close()
     attribution = attribution_report(
-        "overruns", clock.overrun_events(), probe, gc_pauses=gc_pauses.events()
-    )
+        "overruns", clock.overrun_events(), probe, gc_pauses=gc_pauses.events(),
+        core_probe=core_probe,
+    )  # fmt: skip
     ms = {k: v * 1e3 for k, v in stats.as_dict().items() if k not in ("count", "overruns")}
     return {
         "env": "ur5-sim",
@@ -152,6 +169,7 @@ def bench_realtime(
         "overruns_unaccounted": unaccounted("overruns", attribution, stats.overruns),
         **gc_pauses.stats(),
         **probe_summary(probe),
+        "core_probe_stalls": len(core_probe.stalls) if core_probe is not None else None,
         "scheduling": scheduling,
     }
 

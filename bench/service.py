@@ -25,6 +25,7 @@ import typer
 from ppor.actor.options import ActorOptions
 from ppor.bench.common import other_cpu, report, training_load
 from ppor.bench.stalls import (
+    CORE_PROBE_THRESHOLD_S,
     StallProbe,
     attribution_report,
     probe_floor,
@@ -215,10 +216,6 @@ def actor_record(folder: Path, actor_id: str) -> dict:
 
 
 RT_PRIORITY = ActorOptions.rt_priority  # the actor's loop, as the service starts it
-# The loop-core probe wakes every 1 ms, so a stall of s ms shows as s-1 to s ms late. An
-# overrun is 4 ms late; 2 ms catches every core stall that can make one, at the price of
-# more chance meetings (reported as overruns_core_by_chance_expected).
-CORE_PROBE_THRESHOLD_S = 0.002
 
 
 def own_phases(

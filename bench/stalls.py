@@ -38,6 +38,10 @@ from ppor.errors import PporError
 
 Event = tuple[int, int]  # (start_ns, duration_ns), CLOCK_MONOTONIC
 WINDOW_NS = 5_000_000  # a loop stall within 5 ms of a probe stall is the host's
+# The loop-core probe wakes every 1 ms, so a stall of s ms shows as s-1 to s ms late. An
+# overrun is 4 ms late; 2 ms catches every core stall that can make one, at the price of
+# more chance meetings (reported as overruns_core_by_chance_expected).
+CORE_PROBE_THRESHOLD_S = 0.002
 
 
 def attribute(
