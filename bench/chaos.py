@@ -137,13 +137,20 @@ def audit_rows(folder: Path, run: str) -> dict[str, int]:
     """The actors' audit logs against the replay server's log (see the module docstring)."""
     made: dict[tuple[str, int], RolloutChunk] = {}
     acked: set[tuple[str, int]] = set()
+    sessions: dict[str, list[tuple[str, int]]] = {}  # each session's chunks, as it made them
+    session_acked: dict[str, set[tuple[str, int]]] = {}
     for path in sorted((folder / "audit").glob("*.made.log")):
+        stem = path.name[: -len(".made.log")]
+        sessions[stem] = []
         for c in _chunks(path, run):
             made.setdefault((c.actor_id, c.chunk_seq), c)
+            sessions[stem].append((c.actor_id, c.chunk_seq))
     for path in sorted((folder / "audit").glob("*.acked.log")):
-        actor_id = path.name[: -len(".acked.log")].rsplit("-", 1)[0]
+        stem = path.name[: -len(".acked.log")]
+        actor_id = stem.rsplit("-", 1)[0]
         log = ChunkLog(path, fsync=False)
-        acked |= {(actor_id, int(np.frombuffer(p, "<i8")[0])) for p in log.replay()}
+        session_acked[stem] = {(actor_id, int(np.frombuffer(p, "<i8")[0])) for p in log.replay()}
+        acked |= session_acked[stem]
         log.close()
     stored = _chunks(folder / "replay" / "chunks.log", run)
     counts = Counter((c.actor_id, c.chunk_seq) for c in stored)
@@ -172,6 +179,33 @@ def audit_rows(folder: Path, run: str) -> dict[str, int]:
         "rows_never_acked_lost": sum(
             len(c) for k, c in made.items() if k not in acked and k not in first
         ),
+        **_unacked_losses(sessions, session_acked, acked, set(first), made),
+    }
+
+
+def _unacked_losses(
+    sessions: dict[str, list[tuple[str, int]]],
+    session_acked: dict[str, set[tuple[str, int]]],
+    acked: set[tuple[str, int]],
+    stored: set[tuple[str, int]],
+    made: dict[tuple[str, int], RolloutChunk],
+) -> dict[str, int]:
+    """Where the rows made but never acknowledged nor stored were, per actor session: after
+    the session's last acknowledged chunk (the tail a SIGKILL takes with it, in
+    ``sessions_with_rows_lost`` sessions: at most the actor kills), or before it, which
+    only an outbox that gave a chunk up could do (must be 0)."""
+    tail = mid = lost_sessions = 0
+    for stem, chunks in sessions.items():
+        mine = session_acked.get(stem, set())
+        last = max((i for i, k in enumerate(chunks) if k in mine), default=-1)
+        lost = [(i, k) for i, k in enumerate(chunks) if k not in acked and k not in stored]
+        tail += sum(len(made[k]) for i, k in lost if i > last)
+        mid += sum(len(made[k]) for i, k in lost if i < last)
+        lost_sessions += any(i > last for i, _ in lost)
+    return {
+        "rows_lost_with_a_killed_actor": tail,
+        "sessions_with_rows_lost": lost_sessions,
+        "rows_never_acked_lost_mid_session": mid,
     }
 
 

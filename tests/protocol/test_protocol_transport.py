@@ -136,9 +136,12 @@ def test_wildcard_publish_reaches_every_matching_process(
 ) -> None:
     a, b = pair
     got: list[str] = []
-    a.subscribe(keys.control(RUN, "actor", "sim-0"), lambda k, p: got.append(k))
-    a.subscribe(keys.control(RUN, "learner", "l0"), lambda k, p: got.append(k))
-    publish_until(b, keys.control(RUN), b"stop", lambda: len(got) >= 2)
+    a.subscribe(keys.control(RUN, "actor", "sim-0"), lambda k, p: got.append(("actor", k)))
+    a.subscribe(keys.control(RUN, "learner", "l0"), lambda k, p: got.append(("learner", k)))
+    publish_until(
+        b, keys.control(RUN), b"stop", lambda: {who for who, _ in got} >= {"actor", "learner"}
+    )
+    assert {k for _, k in got} == {keys.control(RUN)}  # each got the wildcard's own key
 
 
 def test_queryable_get_round_trip(pair: tuple[Transport, Transport]) -> None:
@@ -370,9 +373,20 @@ def test_star_of_clients_through_one_hub() -> None:
 
 
 def test_connect_to_nothing_still_opens_as_peer() -> None:
-    """A peer may start before the process it connects to (it retries in the background)."""
-    t = ZenohTransport.open(connect=[loopback_endpoint(free_port())])
-    t.close()
+    """A peer may start before the process it connects to: it opens, and retries in the
+    background until the listener is up, then the two talk."""
+    ep = loopback_endpoint(free_port())
+    early = ZenohTransport.open(connect=[ep])
+    try:
+        assert early.get("late/ready", timeout=0.2) is None  # nobody there yet
+        late = ZenohTransport.open(listen=[ep])
+        try:
+            late.queryable("late/ready", lambda _: b"up")
+            assert wait_for(lambda: early.get("late/ready", timeout=0.5) == b"up", 20.0)
+        finally:
+            late.close()
+    finally:
+        early.close()
 
 
 def test_synchronous_hub_delivers_inline() -> None:

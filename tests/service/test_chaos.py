@@ -16,6 +16,7 @@ ZERO = (
     "acked_rows_lost", "acked_chunks_not_in_audit", "rows_stored_twice", "rows_stored_not_made",
     "rows_stored_differ", "batch_digest_mismatches", "batches_skipped", "optimiser_steps_wrong",
     "crashes", "actor_held_s_at_learner_kills", "actor_held_s_at_replay_kills",
+    "rows_never_acked_lost_mid_session",
 )  # fmt: skip
 # The actor never waits for a killed learner or replay server (held 0 s). Its overruns in
 # those windows are timing, which the shared test machine can disturb: `ppor bench chaos`
@@ -42,6 +43,11 @@ def test_a_kill_of_each_process_loses_no_acked_row_and_the_learner_resumes(tmp_p
     assert got["rows_acked"] > 300 and got["rows_stored"] >= got["rows_acked"]
     assert got["batches_consumed"] >= 2
     assert got["learner_resumes_said"] == got["learner_restarts"] == 1
+    # a resume breaks the chain of optimiser steps once at most: every other row is checked
+    assert got["optimiser_rows_unchecked"] <= got["learner_restarts"]
+    # rows never acknowledged are lost only as the tail of a killed actor session
+    assert got["sessions_with_rows_lost"] <= got["kills_actor"]
+    assert got["rows_never_acked_lost"] == got["rows_lost_with_a_killed_actor"]
     assert got["exit_codes_at_stop"] == {"learner": 0, "replay": 0, "actor": 0}
 
     # the audit sees what it is there to see: a chunk stored twice, a lost acked chunk,
@@ -69,6 +75,14 @@ def test_a_kill_of_each_process_loses_no_acked_row_and_the_learner_resumes(tmp_p
     shutil.copy(run / "replay" / "chunks.log", log)
     learner = audit_learner(bad, got_run_id(run), 100)
     assert learner["optimiser_steps_wrong"] == 1 and learner["batch_digest_mismatches"] == 1
+    its = [int(r["iteration"]) for r in table]
+    i = next(i for i in range(1, len(its) - 1) if its[i - 1] + 1 == its[i] == its[i + 1] - 1)
+    with open(bad / "progress.csv", "w", newline="") as fh:  # a row gone: the next unchecked
+        w = csv.DictWriter(fh, fieldnames=list(table[0]))
+        w.writeheader()
+        w.writerows(table[:i] + table[i + 1 :])
+    gap = audit_learner(bad, got_run_id(run), 100)
+    assert gap["optimiser_rows_unchecked"] == got["optimiser_rows_unchecked"] + 1
 
 
 def got_run_id(folder) -> str:
