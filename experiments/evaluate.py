@@ -19,10 +19,14 @@ Contract:
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import math
 import os
+import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -329,28 +333,62 @@ def make_eval_env(env_name: str, seed: int, video: bool, width: int, height: int
 def _render(env: Any, first: bool) -> np.ndarray:
     if not first:
         return env.render()
+    with _quiet_half_built_gl_contexts():
+        return _first_render(env)
+
+
+@contextlib.contextmanager
+def _quiet_half_built_gl_contexts() -> Iterator[None]:
+    """The first render's failure stays one line: mujoco's ``GLContext`` that failed to
+    make its context (no libOSMesa) raises again from its ``__del__`` when freed, which
+    Python prints as a traceback ("Exception ignored in"). Freed here, that one is dropped;
+    every other unraisable exception still goes to the usual hook."""
+    hook = sys.unraisablehook
+
+    def filtered(u: Any) -> None:
+        if getattr(u.object, "__qualname__", "") != "GLContext.__del__":
+            hook(u)
+
+    sys.unraisablehook = filtered
+    try:
+        yield
+    finally:
+        gc.collect()  # a half-built context in a reference cycle goes now, not at exit
+        sys.unraisablehook = hook
+
+
+def _first_render(env: Any) -> np.ndarray:
     try:
         frame = env.render()
     except PporError:
         raise
     except Exception as exc:  # no display / no OSMesa / no PyOpenGL: say how to get one
-        import gymnasium as gym
+        error = _render_error(exc)
+    else:
+        if frame is None:
+            raise PporError("the env rendered no frame (does it support render_mode='rgb_array'?)")
+        return frame
+    # raised here, not in the handler: the error does not keep the failure's frames (and a
+    # half-built GL context in them) alive as its context until the process exits
+    raise error
 
-        from ppor.ur5.sim.render import RenderUnavailable
 
-        gl = os.environ.get("MUJOCO_GL", "(unset)")
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        if isinstance(exc, gym.error.DependencyNotInstalled):  # e.g. pygame for classic control
-            raise PporError(f"rendering unavailable: {reason}") from None
-        if isinstance(exc, RenderUnavailable):  # already says how
-            raise PporError(f"rendering unavailable (MUJOCO_GL={gl}): {exc}") from None
-        raise PporError(
-            f"rendering unavailable (MUJOCO_GL={gl}): {reason}; without a display install "
-            f"libosmesa6 and PyOpenGL ({VIDEO_EXTRA}) and set MUJOCO_GL=osmesa"
-        ) from None
-    if frame is None:
-        raise PporError("the env rendered no frame (does it support render_mode='rgb_array'?)")
-    return frame
+def _render_error(exc: Exception) -> PporError:
+    """The one line for a first render that failed."""
+    import gymnasium as gym
+
+    from ppor.ur5.sim.render import RenderUnavailable
+
+    gl = os.environ.get("MUJOCO_GL", "(unset)")
+    reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    if isinstance(exc, gym.error.DependencyNotInstalled):  # e.g. pygame for classic control
+        return PporError(f"rendering unavailable: {reason}")
+    if isinstance(exc, RenderUnavailable):  # already says how
+        return PporError(f"rendering unavailable (MUJOCO_GL={gl}): {exc}")
+    return PporError(
+        f"rendering unavailable (MUJOCO_GL={gl}): {reason}; without a display install "
+        f"libosmesa6 and PyOpenGL ({VIDEO_EXTRA}) and set MUJOCO_GL=osmesa"
+    )
 
 
 def _import_mujoco() -> None:

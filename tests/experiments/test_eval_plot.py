@@ -150,6 +150,35 @@ def test_mp4_decodes_to_every_step(ur5_run, tmp_path) -> None:
     assert frames.std() > 5  # a picture, not a blank buffer
 
 
+NO_OSMESA = """
+import sys
+import mujoco.osmesa
+from OpenGL.error import NullFunctionError
+
+def missing(*args):  # what PyOpenGL does on a machine without libOSMesa
+    raise NullFunctionError("Attempt to call an undefined function OSMesaCreateContextExt")
+
+mujoco.osmesa.osmesa.OSMesaCreateContextExt = missing
+from ppor.cli import main
+sys.argv = ["ppor", "eval", *sys.argv[1:]]
+main()
+"""
+
+
+def test_a_renderer_that_cannot_start_is_one_line_and_no_traceback(ur5_run, tmp_path) -> None:
+    """Without libOSMesa, mujoco's half-built GLContext raises again from its __del__ when it
+    is freed; the user still sees the one error line, nothing after it."""
+    gif = tmp_path / "none.gif"
+    proc = subprocess.run(
+        [sys.executable, "-c", NO_OSMESA, str(ur5_run), "--episodes", "1", "--video", str(gif)],
+        capture_output=True, text=True, timeout=120, env={**ENV, "MUJOCO_GL": "osmesa"},
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("ppor: error: rendering unavailable"), lines
+    assert "OSMesaCreateContextExt" in lines[0] and not gif.exists()
+
+
 def test_fetchreach_video_and_success(fetch_run, tmp_path) -> None:
     gif = tmp_path / "fetch.gif"
     res = eval_json(
