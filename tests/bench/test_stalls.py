@@ -188,6 +188,7 @@ def _can_fifo() -> bool:
     return True
 
 
+@pytest.mark.promise
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or not _can_fifo(), reason="needs FIFO")
 def test_a_loop_cannot_delay_the_probe_that_outranks_it_on_its_core() -> None:
     """The premise of the loop core's probe: a loop at FIFO 10 busy for 30 ms delays a probe
@@ -238,6 +239,7 @@ def test_a_probe_not_real_time_refuses_to_attribute() -> None:
     assert rep["overruns_core"] is None
 
 
+@pytest.mark.promise
 def test_the_probe_reports_the_policy_it_got() -> None:
     with StallProbe(priority=0) as off:  # asks for none: the normal scheduler
         pass

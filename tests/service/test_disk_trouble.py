@@ -63,6 +63,7 @@ def _mount(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+@pytest.mark.promise
 def test_a_full_disk_stops_acks_once_loses_nothing_and_read_only_is_refused(tmp_path) -> None:
     p = plan(tmp_path, clock="fast", steps=10**6, batch_size=500, extra_learner=SMALL)
     where = p.out / "replay"

@@ -63,6 +63,7 @@ def _netns_ok() -> bool:
         return False
 
 
+@pytest.mark.promise
 @pytest.mark.skipif(not _netns_ok(), reason="needs a private network namespace (unshare -rn)")
 def test_every_process_kind_listens_on_loopback_only_and_never_scouts(tmp_path: Path) -> None:
     """In a network namespace of its own (so the default port 7447 is free), each way the CLI
