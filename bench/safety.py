@@ -44,6 +44,7 @@ from ppor.errors import PporError
 from ppor.protocol.codec import MessageError
 from ppor.protocol.messages import Encoder, RolloutChunk
 from ppor.ur5.sim.arm import TICK
+from ppor.ur5.sim.controller_safety import ControllerSafety
 from ppor.ur5.sim.monitor import MonitoredArm, SafetyMonitor
 from ppor.ur5.sim.setups import UR5_DEFAULT
 
@@ -198,7 +199,9 @@ def run_sim(steps: int, seed: int = 0) -> dict[str, Any]:
 
     started = time.monotonic()
     monitor = SafetyMonitor(gap_limit_s=GAP_LIMIT_S["sim"])
-    env = make_ur5_reacher(seed=seed, clock="fast", arm=MonitoredArm(monitor, seed=seed))
+    # the controller's own safety, with the joint limits the emulator path's controller has
+    arm = MonitoredArm(monitor, seed=seed, controller=ControllerSafety("ur5-default"))
+    env = make_ur5_reacher(seed=seed, clock="fast", arm=arm)
     policy, sink = BadPolicy(env.observation_space.shape[0], seed=seed), EncodingSink()
     loop = bad_policy_loop(env, policy, sink, seed)
     reacher = env.unwrapped
@@ -221,7 +224,7 @@ def _switch_interval(seconds: float) -> Iterator[None]:
         sys.setswitchinterval(old)
 
 
-def run_link(steps: int, seed: int = 0, firmware: float = 3.5) -> dict[str, Any]:
+def run_link(steps: int, seed: int = 0, firmware: str | tuple[int, ...] = "3.5") -> dict[str, Any]:
     """The campaign through the link process and TCP to an emulator process, in real time."""
     from ppor.bench.ur5_link import local_emulator
     from ppor.ur5.link.dashboard import DashboardClient

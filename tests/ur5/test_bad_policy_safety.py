@@ -155,3 +155,30 @@ def test_a_fault_the_emulator_caused_by_stalling_is_counted_apart() -> None:
     on_time = [{"fault_events": faults, "faults": len(faults), "faults_arm_late": 0}]
     attribute_faults(on_time, [])  # with the packets on time the fault is the link's
     assert on_time[0]["faults"] == len(faults)
+
+
+def test_the_sim_paths_fault_count_can_be_non_zero() -> None:
+    """The sim path's arm has the controller's own checks (those the emulator applies), so
+    its fault count counts: with the task's limits wider than the controller's, a policy
+    that drives the shoulder up protective-stops the simulated arm, and the reacher sees it."""
+    import dataclasses
+
+    import numpy as np
+
+    from ppor.ur5.sim.controller_safety import ControllerSafety
+    from ppor.ur5.sim.reacher import make_ur5_reacher
+    from ppor.ur5.sim.setups import UR5_DEFAULT
+
+    loose = dataclasses.replace(
+        UR5_DEFAULT,
+        angles_high=UR5_DEFAULT.angles_high + np.radians([0, 40, 0, 0, 0, 0]),
+        end_effector_low=np.array([-2.0, -2.0, -2.0]),
+        end_effector_high=np.array([2.0, 2.0, 2.0]),
+    )
+    arm = MonitoredArm(SafetyMonitor(), controller=ControllerSafety("ur5-default"))
+    env = make_ur5_reacher(seed=0, arm=arm, setup=loose, episode_steps=400)
+    env.reset()
+    for _ in range(300):
+        env.step(np.array([1.0, 0.0], dtype=np.float32))
+    assert env.unwrapped.protective_stops >= 1
+    assert any("joint 1" in r for r in arm.pstop_reasons)

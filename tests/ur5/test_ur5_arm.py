@@ -7,7 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from ppor.ur5.sim.arm import JOINT_SPEED_LIMIT, TICK, ArmState, SafetyMode, SimulatedArm
+from ppor.ur5.sim.arm import (
+    JOINT_SPEED_LIMIT,
+    STOP_DECELERATION,
+    TICK,
+    ArmState,
+    SafetyMode,
+    SimulatedArm,
+)
 from ppor.ur5.sim.kinematics import tool_vector
 from ppor.ur5.sim.setups import UR5_DEFAULT
 
@@ -284,3 +291,31 @@ def test_a_run_of_ticks_is_tick_by_tick_through_every_mode() -> None:
         for field in ("time", "q_actual", "qd_actual", "q_target", "qd_target", "qdd_target"):
             assert np.array_equal(getattr(x, field), getattr(y, field)), field
     assert np.array_equal(a[-1].q_target, UR5_DEFAULT.q_ref) and not a[-1].qd_actual.any()
+
+
+def test_the_controllers_own_safety_protective_stops_the_simulated_arm() -> None:
+    """With the controller's checks (the emulator's), a joint driven past its limit and a
+    speedj left without commands while moving each protective-stop the arm; without them the
+    arm, as the reacher's fast path has it, goes on."""
+    from ppor.ur5.sim.controller_safety import ControllerSafety, joint_limits
+
+    _, high = joint_limits("ur5-default")
+    arm = SimulatedArm(controller=ControllerSafety("ur5-default", starve_limit=10.0))
+    to_limit = (high[1] - UR5_DEFAULT.q_ref[1]) / 0.3
+    for _ in range(round((to_limit + 0.5) / 0.04)):  # a speedj every 40 ms, as the reacher
+        arm.speedj([0, 0.3, 0, 0, 0, 0], 1.4, 0.008)
+        state = arm.advance(5)
+    assert state.safety_mode == SafetyMode.PROTECTIVE_STOP
+    assert arm.pstop_reasons and "joint 1" in arm.pstop_reasons[0]
+    # it stopped on the tick after the limit, braking at the stop's deceleration
+    assert arm.state().q_actual[1] < high[1] + 0.3 * TICK + 0.3**2 / (2 * STOP_DECELERATION)
+
+    starved = SimulatedArm(controller=ControllerSafety("physical", starve_limit=0.2))
+    starved.speedj([0, 0.3, -0.3, 0, 0, 0], 1.4, 0.008)
+    states = _run(starved, 0.4)
+    stop = next(s for s in states if s.safety_mode == SafetyMode.PROTECTIVE_STOP)
+    assert 0.2 < stop.time <= 0.2 + 2 * TICK and "starved" in starved.pstop_reasons[0]
+
+    free = SimulatedArm()
+    free.speedj([0, 0.3, 0, 0, 0, 0], 1.4, 0.008)
+    assert free.advance(round((to_limit + 0.5) / TICK)).safety_mode == SafetyMode.NORMAL

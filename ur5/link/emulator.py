@@ -39,8 +39,8 @@ from ppor.ur5.link.versions import (
     stream_period,
 )
 from ppor.ur5.sim.arm import TICK, ArmState, RobotMode, SafetyMode, SimulatedArm
+from ppor.ur5.sim.controller_safety import ControllerSafety, joint_limits
 from ppor.ur5.sim.monitor import SafetyMonitor
-from ppor.ur5.sim.setups import UR5_DEFAULT
 
 __all__ = [
     "FAULT_KINDS",
@@ -58,23 +58,6 @@ log = logging.getLogger(__name__)
 JOINT_MODE_RUNNING = 253.0
 JOINT_MODE_POWER_OFF = 239.0
 FAULT_KINDS = ("drop", "latency", "truncate", "garbage", "stall", "resume", "pstop", "estop")
-
-
-def joint_limits(name: str) -> tuple[np.ndarray, np.ndarray]:
-    """Joint limits (rad) by preset name.
-
-    ``physical``: the UR5's +-2 pi on every joint. ``ur5-default``: SenseAct's UR5_default
-    limits on the 2-D reacher's joints (1 and 2) and +-2 pi elsewhere; the other joints sit at
-    q_ref, whose shoulder-pan angle is outside UR5_default's pan limits by design.
-    """
-    low, high = np.full(6, -2 * np.pi), np.full(6, 2 * np.pi)
-    if name == "physical":
-        return low, high
-    if name == "ur5-default":
-        for j in (1, 2):
-            low[j], high[j] = UR5_DEFAULT.angles_low[j], UR5_DEFAULT.angles_high[j]
-        return low, high
-    raise ValueError(f"unknown joint-limit preset {name!r} (physical, ur5-default)")
 
 
 @dataclass
@@ -168,7 +151,9 @@ class UR5Emulator:
         self.packet_size = self.layout.size + self.config.packet_extra
         self.period = stream_period(self.version)  # s between packets
         self._per_tick = round(TICK / self.period)  # packets per arm tick
-        self._limits = joint_limits(self.config.limits)
+        self._safety = ControllerSafety(
+            self.config.limits, self.config.starve_limit, self.config.moving_speed
+        )
         self.arm = SimulatedArm(self.config.q0, seed=self.config.seed)
         # UR5_default's box and speed_max, watched every tick in wall time (under _arm_lock)
         self.monitor = SafetyMonitor()
@@ -585,21 +570,13 @@ class UR5Emulator:
             self.rtde.text(f"protective stop: {reason}", level=3)
 
     def _controller_checks(self, state: ArmState, now: float) -> None:
-        """The controller's own safety: starvation under speedj and joint limits."""
+        """The controller's own safety (``ControllerSafety``), in wall time."""
         if state.safety_mode not in (SafetyMode.NORMAL, SafetyMode.REDUCED):
             return
-        speed = float(np.abs(state.qd_actual).max())
-        starved = now - self._last_motion_cmd
-        if self._speed_active and starved > self.config.starve_limit:
-            if speed > self.config.moving_speed:
-                self._pstop_locked(f"starved of commands for {starved:.3f} s while moving")
-                return
-        low, high = self._limits
-        q, qd = state.q_actual, state.qd_actual
-        outward = ((q < low) & (qd < -1e-3)) | ((q > high) & (qd > 1e-3))
-        if outward.any():
-            joint = int(np.flatnonzero(outward)[0])
-            self._pstop_locked(f"joint {joint} at {q[joint]:.4f} rad beyond its limit")
+        starved = now - self._last_motion_cmd if self._speed_active else None
+        reason = self._safety.violation(state.q_actual, state.qd_actual, starved)
+        if reason is not None:
+            self._pstop_locked(reason)
 
     def _packet(self, state: ArmState, time_s: float) -> bytes:
         robot_mode = self._robot_mode(state)

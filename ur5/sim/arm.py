@@ -64,6 +64,7 @@ from enum import IntEnum
 import mujoco
 import numpy as np
 
+from ppor.ur5.sim.controller_safety import ControllerSafety
 from ppor.ur5.sim.kinematics import forward_position
 from ppor.ur5.sim.model import SERVO_KP, SERVO_KV, TIMESTEP, TORQUE_LIMIT, load_model
 from ppor.ur5.sim.setups import UR5_DEFAULT
@@ -295,13 +296,17 @@ class SimulatedArm:
         seed: int | None = None,
         noise_std: float = 0.0,
         playback: bool = True,
+        controller: ControllerSafety | None = None,
     ) -> None:
         """Start at rest at ``q0`` (default ``UR5_default``'s q_ref).
 
         ``noise_std`` (rad, rad/s) adds seeded Gaussian encoder noise to the reported
         ``q_actual``/``qd_actual``; 0 (the default) reports the physics exactly.
         ``playback``: play the reference back while the physics would land on it (module
-        doc); False integrates the servo physics at every tick.
+        doc); False integrates the servo physics at every tick. ``controller``: the UR
+        controller's own safety checks, applied after every tick in controller time (a
+        violation protective-stops the arm; ``pstop_reasons`` says why); None: none, as the
+        emulator, which applies them in wall time, needs.
         """
         self._noise_std = float(noise_std)
         self._playback = bool(playback)
@@ -355,6 +360,10 @@ class SimulatedArm:
         self._at_rest = True
         self.physics_ticks = 0
         self.playback_ticks = 0
+        self._controller = controller
+        self._last_motion_cmd = 0.0  # controller time of the last accepted speedj/stopj/movej
+        self._speed_active = False  # a non-zero speedj is the last motion command
+        self.pstop_reasons: list[str] = []
         self._safety_mode = SafetyMode.NORMAL
         self.data.qpos[:] = self._q_t
         self.data.ctrl[:] = self._q_t
@@ -374,6 +383,7 @@ class SimulatedArm:
             qd_vec /= peak
         self._set_speed(qd_vec, accel)
         self._pending_move = None
+        self._motion_command(bool(qd_vec.any()))
         del t_min  # the target holds until the next command (module doc)
 
     def stopj(self, a: float) -> None:
@@ -383,6 +393,7 @@ class SimulatedArm:
             return
         self._set_speed(np.zeros(6), accel)
         self._pending_move = None
+        self._motion_command(False)
 
     def movej(self, q: Sequence[float], a: float = 1.4, v: float = 1.05, t: float = 0.0) -> None:
         """Move to joint angles ``q`` on a synchronised trapezoid (duration ``t`` when t > 0)."""
@@ -395,6 +406,7 @@ class SimulatedArm:
             return
         self._pending_move = (goal, accel, speed, duration)
         self._set_speed(np.zeros(6), accel)  # brake first if moving; the move starts at rest
+        self._motion_command(False)
 
     # ---- safety --------------------------------------------------------------------------
     def protective_stop(self) -> None:
@@ -419,7 +431,12 @@ class SimulatedArm:
     def _may_move(self) -> bool:
         return self._safety_mode in _MOVING_MODES
 
+    def _motion_command(self, speed_active: bool) -> None:
+        self._last_motion_cmd = self.time
+        self._speed_active = speed_active
+
     def _halt(self) -> None:
+        self._speed_active = False
         self._set_speed(np.zeros(6), STOP_DECELERATION)
         self._pending_move = None
         self._move = None
@@ -466,6 +483,12 @@ class SimulatedArm:
         return self._state
 
     def _run_ticks(self, n: int) -> None:
+        if self._controller is not None:  # checked after every tick
+            for _ in range(n):
+                if self._play_back(1) == 0:
+                    self._step_tick()
+                self._controller_checks()
+            return
         left = n
         while left > 0:
             done = self._play_back(min(left, _RUN))
@@ -473,6 +496,21 @@ class SimulatedArm:
                 self._step_tick()
                 done = 1
             left -= done
+
+    def _controller_checks(self) -> None:
+        """The controller's own safety on the arm's state after a tick (controller_safety)."""
+        assert self._controller is not None
+        if self._safety_mode not in _MOVING_MODES:
+            return
+        if self._on_reference:
+            q, qd = self._q_t, self._v_ref
+        else:
+            q, qd = self.data.qpos, self.data.qvel
+        starved = self.time - self._last_motion_cmd if self._speed_active else None
+        reason = self._controller.violation(q, qd, starved)
+        if reason is not None:
+            self.pstop_reasons.append(reason)
+            self.protective_stop()
 
     # ---- playback: a run of ticks at once --------------------------------------------------
     def _play_back(self, n: int) -> int:
