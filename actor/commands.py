@@ -18,6 +18,13 @@ def actor(
     dashboard_port: int = typer.Option(
         29999, "--dashboard-port", help="UR dashboard port, for unlocking protective stops."
     ),
+    state: str = typer.Option(
+        "realtime", "--state", help="UR state source: realtime, rtde or auto (RTDE if there)."
+    ),
+    rtde_port: int = typer.Option(30004, "--rtde-port", help="UR controller RTDE port."),
+    firmware: str | None = typer.Option(
+        None, "--firmware", help="UR software, e.g. 3.15 or 5.12: overrides what it reports."
+    ),
     env: str = typer.Option(
         "ur5-sim", "--env", help="ur5-sim, fetchreach, fetchreach-dense or gym:<id> (sim)."
     ),
@@ -74,6 +81,9 @@ def actor(
         host=host,
         port=port,
         dashboard_port=dashboard_port,
+        state=state,
+        rtde_port=rtde_port,
+        firmware=firmware,
         run=run,
         actor_id=actor_id,
         listen=list(listen),
@@ -91,9 +101,26 @@ def actor(
     )
     if audit and run_dir is None:
         raise PporError("--audit writes into --run-dir: give one")
+    check_link_flags(state, firmware)
     code = run_actor(opts)
     if code:
         raise typer.Exit(code)
+
+
+def check_link_flags(state: str, firmware: str | None) -> None:
+    """Refuse a bad ``--state`` or ``--firmware`` before anything connects (one line, exit 2).
+
+    The version stays text here: the link keys it as a tuple, since 3.10 is no float 3.1."""
+    from ppor.ur5.link.faults import STATE_SOURCES
+    from ppor.ur5.link.versions import VersionError, parse_version
+
+    if state not in STATE_SOURCES:
+        raise PporError(f"--state {state!r}: choose from {', '.join(STATE_SOURCES)}")
+    if firmware is not None:
+        try:
+            parse_version(firmware)
+        except VersionError as exc:
+            raise PporError(f"--firmware: {exc}") from None
 
 
 def register(app: typer.Typer) -> None:

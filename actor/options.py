@@ -21,6 +21,9 @@ class ActorOptions:
     host: str | None = None
     port: int = 30003
     dashboard_port: int = 29999
+    state: str = "realtime"  # the UR link's state source: realtime (30003), rtde (30004), auto
+    rtde_port: int = 30004
+    firmware: str | None = None  # the controller's software, overriding what it reports
     run: str = DEFAULT_RUN
     actor_id: str | None = None  # default: "<robot>-<pid>"
     listen: list[str] = field(default_factory=list)

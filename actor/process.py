@@ -75,7 +75,13 @@ def build_env(opts: ActorOptions) -> tuple[Any, Pacer, float]:
 
         link_rt = opts.rt_priority + 1 if opts.rt_priority > 0 else 0  # a tick outranks a step
         env = make_ur5_link_env(
-            opts.host, opts.port, opts.dashboard_port, seed=opts.seed, link_priority=link_rt
+            opts.host,
+            opts.port,
+            opts.dashboard_port,
+            seed=opts.seed,
+            firmware=opts.firmware,
+            link_priority=link_rt,
+            link_options={"state": opts.state, "rtde_port": opts.rtde_port},
         )
         return env, EnvPaced(None), UR5_DT  # the controller's 125 Hz stream paces steps
     from ppor.envs.registry import make_env

@@ -16,6 +16,7 @@ in time). A fatal fault (e-stop, too many protective stops) raises :class:`LinkF
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -200,7 +201,7 @@ def connect_ur5(
     wait: float = 5.0,
     in_process: bool = False,
     link_priority: int = LINK_PRIORITY,
-    **options: float | bool,
+    **options: float | bool | str | int,
 ) -> LinkArm:
     """Connect to a UR controller (or the emulator) and return it as a reacher backend.
 
@@ -211,11 +212,13 @@ def connect_ur5(
     stale_limit, ...). Raises LinkError with a clear message when no state arrives within
     ``wait`` seconds.
     """
-    config = LinkConfig(host=host, port=port, dashboard_port=dashboard_port, firmware=firmware)
-    for name, value in options.items():
-        if not hasattr(config, name):
+    known = {f.name for f in dataclasses.fields(LinkConfig)}
+    for name in options:
+        if name not in known:
             raise LinkError(f"unknown ur5 link option {name!r}")
-        setattr(config, name, value)
+    # built in one go, so that __post_init__ checks every option (state, firmware, ...)
+    where = {"host": host, "port": port, "dashboard_port": dashboard_port, "firmware": firmware}
+    config = LinkConfig(**{**where, **options})  # type: ignore[arg-type]
     if in_process:
         return LinkArm(UR5Communicator(config).start(wait=wait))
     return LinkArm(ProcessCommunicator(config, rt_priority=link_priority).start(wait=wait))

@@ -84,7 +84,7 @@ def make_ur5_link_env(
     dashboard_port: int = 29999,
     *,
     seed: int | None = None,
-    firmware: float | None = None,
+    firmware: str | tuple[int, ...] | None = None,
     wait: float = 5.0,
     in_process: bool = False,
     link_priority: int = LINK_PRIORITY,
@@ -97,8 +97,9 @@ def make_ur5_link_env(
     thread of this one; see :func:`~ppor.ur5.link.arm.connect_ur5`). ``link_options`` go to
     :class:`~ppor.ur5.link.communicator.LinkConfig` (speedj_timeout, stale_limit, ...);
     ``reacher_options`` to ``make_ur5_reacher`` (episode_steps, ...). The link paces the env
-    (one tick per state packet), so the reacher's clock is "fast". Raises LinkError (a
-    PporError) when the controller cannot be reached.
+    (one tick per state packet), so the reacher's clock is "fast". ``firmware`` (text such
+    as "3.10" or a tuple, never a float) overrides the version the controller reports.
+    Raises LinkError (a PporError) when the controller cannot be reached.
     """
     from ppor.ur5.sim.reacher import make_ur5_reacher
 
