@@ -157,9 +157,10 @@ def audit_rows(folder: Path, run: str) -> dict[str, int]:
     first = {}
     for c in stored:
         first.setdefault((c.actor_id, c.chunk_seq), c)
+    # a row stored again under another chunk (a chunk stored twice is counted above, once)
     row_keys = Counter(
         (c.actor_id, int(c.episode_id[i]), c.obs[i].tobytes(), c.action[i].tobytes())
-        for c in stored
+        for c in first.values()
         for i in range(len(c))
     )
     return {

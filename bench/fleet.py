@@ -14,10 +14,14 @@ flushing its chunks). From what the processes wrote and said it reports:
   weights version minus the one the actor acts with, in versions, sampled twice a second
   from their Stats exactly as ``ppor status`` shows it; ``row_lag_max``: the learner's
   worst row lag in iterations (progress.csv ``policy_lag``);
-- ``rows_lost``: rows of chunks the actors saw acknowledged that are not in the replay
-  server's log (must be 0); ``rows_duplicated``: rows the log holds more than once (must
-  be 0); ``rows_unacked_at_exit``: rows acted but never acknowledged (an actor that did
-  not finish its flush), reported apart because no one promised to store them.
+- rows by their identities, as ``bench chaos`` counts them (``bench.chaos.audit_rows``:
+  the actors run with ``--audit``, so each keeps the chunks it made and the acks it got):
+  ``rows_lost``, rows of acknowledged chunks that are not in the replay server's log (must
+  be 0); ``rows_duplicated``, chunks or rows (actor, episode, observation, action) the log
+  holds more than once (must be 0); ``rows_stored_not_made`` and ``rows_stored_differ``
+  (must be 0); ``rows_unacked_at_exit``, rows acted (the loop's own count) but never
+  acknowledged, reported apart because no one promised to store them. An actor that
+  wrote no final record is an error, not 0 rows.
 
 Nothing here reaches into a process: the figures come from the run folder and the bus.
 """
@@ -31,7 +35,6 @@ import shutil
 import statistics
 import tempfile
 import time
-from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -116,7 +119,7 @@ def run_fleet(
 
     plan = ServicePlan(
         env="ur5-sim", variant=variant, steps=steps, clock=clock, out=folder,
-        port=free_port(), actors=n, batch_size=batch_size,
+        port=free_port(), actors=n, batch_size=batch_size, extra_actor=["--audit"],
     )  # fmt: skip
     t0 = time.monotonic()
     svc = Service(plan, batch_size)
@@ -178,57 +181,55 @@ def learner_figures(folder: Path) -> dict[str, Any]:
 
 
 def row_accounting(folder: Path, run: str, actor_ids: list[str]) -> dict[str, Any]:
-    """Rows acted, acknowledged, stored, lost and duplicated, per actor and in all."""
+    """Rows acted, acknowledged, stored, lost and duplicated, per actor and in all: the rows'
+    identities in the actors' audit logs against the replay server's log."""
+    from ppor.bench.chaos import audit_rows
     from ppor.protocol.chunk_log import ChunkLog
     from ppor.protocol.messages import Receiver, RolloutChunk
 
+    audit = audit_rows(folder, run)
     rx = Receiver(RolloutChunk, run=run)
-    stored: Counter[str] = Counter()
-    copies: Counter[tuple[str, int]] = Counter()
-    dup_rows = 0
-    log_path = folder / "replay" / "chunks.log"
-    if log_path.exists():
-        log = ChunkLog(log_path, fsync=False)
-        try:
-            for payload in log.replay():
-                got = rx.receive(payload)
-                if got is None:
-                    continue
-                c = got.msg
-                copies[(c.actor_id, c.chunk_seq)] += 1
-                if copies[(c.actor_id, c.chunk_seq)] > 1:
-                    dup_rows += len(c)
-                else:
-                    stored[c.actor_id] += len(c)
-        finally:
-            log.close()
+    stored: dict[tuple[str, int], int] = {}
+    log = ChunkLog(folder / "replay" / "chunks.log", fsync=False)
+    try:
+        for payload in log.replay():
+            got = rx.receive(payload)
+            if got is not None:
+                stored.setdefault((got.msg.actor_id, got.msg.chunk_seq), len(got.msg))
+    finally:
+        log.close()
     per_actor = {}
-    made = acked = lost = unacked = 0
     rates = []
     backpressure = 0.0
-    resent = 0
+    resent = acted = 0
     for aid in actor_ids:
         path = folder / f"actor-{aid}.json"
-        st = json.loads(path.read_text())["stats"] if path.exists() else {}
-        a_steps, a_acked = int(st.get("steps", 0)), int(st.get("acked_rows", 0))
+        try:
+            st = json.loads(path.read_text())["stats"]
+        except (OSError, ValueError, KeyError) as e:
+            raise PporError(f"bench fleet: actor {aid} left no final record {path} ({e})") from None
+        a_steps, a_acked = int(st["steps"]), int(st.get("acked_rows", 0))
         a_wall = float(st.get("wall_s", NAN))
         rate = a_steps / a_wall if a_wall > 0 else NAN
         rates.append(rate)
         backpressure += float(st.get("backpressure_wait_s", 0.0))
         resent += int(st.get("resent", 0))
-        made, acked = made + a_steps, acked + a_acked
-        lost += max(0, a_acked - stored[aid])
-        unacked += a_steps - a_acked
+        acted += a_steps
+        mine = sum(n for (a, _), n in stored.items() if a == aid)
         per_actor[aid] = {"steps": a_steps, "steps_per_s": rate, "acked_rows": a_acked,
-                          "stored_rows": stored[aid]}  # fmt: skip
+                          "stored_rows": mine}  # fmt: skip
     return {
         "collection_steps_per_s": sum(rates),
-        "rows_acted": made,
-        "rows_acked": acked,
-        "rows_stored": sum(stored[a] for a in actor_ids),
-        "rows_lost": lost,
-        "rows_duplicated": dup_rows,
-        "rows_unacked_at_exit": unacked,
+        "rows_acted": acted,
+        "rows_made": audit["rows_made"],
+        "rows_acked": audit["rows_acked"],
+        "rows_stored": audit["rows_stored"],
+        "rows_lost": audit["acked_rows_lost"],
+        "acked_chunks_not_in_audit": audit["acked_chunks_not_in_audit"],
+        "rows_duplicated": audit["rows_stored_twice"],
+        "rows_stored_not_made": audit["rows_stored_not_made"],
+        "rows_stored_differ": audit["rows_stored_differ"],
+        "rows_unacked_at_exit": acted - audit["rows_acked"],
         "chunks_resent": resent,  # resends the server had to recognise as duplicates
         "backpressure_wait_s": backpressure,
         "by_actor": per_actor,
@@ -267,6 +268,8 @@ ROWS = (
     ("rows_stored", "rows stored"),
     ("rows_lost", "rows lost"),
     ("rows_duplicated", "rows duplicated"),
+    ("rows_stored_not_made", "rows stored that no actor made"),
+    ("rows_stored_differ", "rows stored unlike what was made"),
     ("rows_unacked_at_exit", "rows unacknowledged at exit"),
     ("chunks_resent", "chunks resent"),
     ("backpressure_wait_s", "actors held by backpressure, s"),
