@@ -10,6 +10,12 @@ never runs out between two commands. Callers never block on the socket; they wri
 and read the newest state under a lock. The stale-stream limit scales with the stream's
 period, which the controller's clock tells (the smallest step of its ``time`` field).
 
+The realtime layout follows the controller's own version: before each connection the
+dashboard is asked ``PolyscopeVersion`` (RTDE says it on that path), and the first packet's
+size must be that version's, or the link refuses the stream with one line naming both. A
+configured ``firmware`` overrides the question; a dashboard that cannot answer leaves the
+first packet's size to decide, as before.
+
 Every fault (disconnect, stale stream, malformed packet, protective stop, e-stop or another
 fatal safety mode) is detected in the thread, answered at once with ``stopj`` where the link
 is up, recorded as a typed :class:`FaultEvent`, and latches a *halt*: motion commands are
@@ -41,12 +47,20 @@ from ppor.ur5.link.packets import (
     PacketError,
     PacketFramer,
     RealtimeState,
+    layout_for_version,
     parse_packet,
 )
 from ppor.ur5.link.rtde import RtdeError, RtdeState
 from ppor.ur5.link.rtde_client import RtdeSource
 from ppor.ur5.link.urscript import URScriptError, format_movej, format_speedj, format_stopj
-from ppor.ur5.link.versions import CB3_PERIOD, format_version, stream_period
+from ppor.ur5.link.versions import (
+    CB3_PERIOD,
+    Version,
+    VersionError,
+    format_version,
+    parse_polyscope_reply,
+    stream_period,
+)
 
 __all__ = [
     "FaultEvent",
@@ -81,7 +95,9 @@ class UR5Communicator:
         self._state_cv = threading.Condition(self._lock)
         self._send_lock = threading.Lock()
         self._state: RealtimeState | RtdeState | None = None
-        self.controller_version: tuple[int, ...] | None = None  # as RTDE reported it
+        # as RTDE or the dashboard reported it (None: configured, or not known yet)
+        self.controller_version: tuple[int, ...] | None = None
+        self._dashboard_silent = False  # said once: the dashboard could not tell the version
         self._state_seq = 0
         self._state_at = 0.0
         self._cmd = _Command("none", "", 0.0)
@@ -353,6 +369,7 @@ class UR5Communicator:
         delay = self.config.reconnect_delay
         outage_reported = False
         while not self._closing.is_set():
+            self._ask_version()
             try:
                 sock = socket.create_connection(
                     (self.config.host, self.config.port), timeout=self.config.connect_timeout
@@ -407,6 +424,45 @@ class UR5Communicator:
             if isinstance(source, RtdeSource):
                 source.close()
 
+    def _ask_version(self) -> None:
+        """Ask the dashboard which software the controller runs, for the realtime layout.
+
+        Asked before 30003 is opened, so the stream does not pile up while the dashboard
+        answers; not asked when ``firmware`` is configured (it overrides) or RTDE alone
+        carries the states (it says the version itself), and only until one answer came."""
+        cfg = self.config
+        if cfg.version is not None or cfg.state == "rtde" or self.controller_version is not None:
+            return
+        try:
+            version = parse_polyscope_reply(self._dashboard.polyscope_version())
+            layout = layout_for_version(version)  # PacketError before 3.0
+        except (DashboardError, VersionError, PacketError) as exc:
+            if not self._dashboard_silent:
+                self._dashboard_silent = True
+                log.warning("ur5: %s; the first realtime packet's size decides the layout", exc)
+            return
+        self.controller_version = version
+        self._period = stream_period(version)
+        log.info(
+            "ur5 dashboard: software %s (PolyscopeVersion), %s",
+            format_version(version),
+            "no settled layout" if layout is None else f"{layout.size}-byte realtime packets",
+        )
+
+    def _framer(self) -> PacketFramer:
+        """The realtime framer, expecting the configured firmware's size, else the size of
+        the version the dashboard reported (None: the first packet decides)."""
+        cfg = self.config
+        if cfg.version is not None or self.controller_version is None:
+            return PacketFramer(cfg.expected_size(), cfg.firmware_label())
+        version: Version = self.controller_version
+        layout = layout_for_version(version)
+        return PacketFramer(
+            None if layout is None else layout.size,
+            format_version(version),
+            reported_by="the dashboard (PolyscopeVersion)",
+        )
+
     def _open_rtde(self) -> RtdeSource | None | bool:
         """The RTDE source the configuration asks for; None: read the realtime stream;
         False: RTDE was required and failed (the fault is recorded)."""
@@ -453,7 +509,7 @@ class UR5Communicator:
     def _stream(self, sock: socket.socket, source: RtdeSource | None) -> None:
         """Read states (from RTDE, or the realtime stream) and answer each control tick on
         the realtime socket; with RTDE the realtime stream is read and dropped."""
-        framer = PacketFramer(self.config.expected_size(), self.config.firmware_label())
+        framer = self._framer()
         state_sock = sock if source is None else source.sock
         socks = [state_sock] if source is None else [state_sock, sock]
         what = "state packet" if source is None else "RTDE data package"

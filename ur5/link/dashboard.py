@@ -113,6 +113,10 @@ class DashboardClient:
     def close_safety_popup(self) -> str:
         return self.command("close safety popup")
 
+    def polyscope_version(self) -> str:
+        """The controller's software, as the dashboard prints it ("URSoftware 3.15.7...")."""
+        return self.command("PolyscopeVersion")
+
     def robotmode(self) -> str:
         return self.command("robotmode")
 

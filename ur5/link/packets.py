@@ -381,20 +381,27 @@ def _note_longer(size: int) -> None:
 class PacketFramer:
     """Cut a TCP byte stream into whole packets by ``message_size``.
 
-    The first packet fixes the size (or ``expected_size`` does, the layout of the configured
-    ``firmware``); a later packet of another size, or an unknown size, raises PacketError and
-    the framer refuses further bytes: once misframed, the only safe recovery is a new
-    connection. A configured size accepts a longer packet of a size no layout has (a newer
-    minor version), never another known layout's size.
+    The first packet fixes the size (or ``expected_size`` does: the layout of the configured
+    ``firmware``, or of the one the controller reported, ``reported_by`` naming who said it);
+    a later packet of another size, or an unknown size, raises PacketError and the framer
+    refuses further bytes: once misframed, the only safe recovery is a new connection. An
+    expected size accepts a longer packet of a size no layout has (a newer minor version),
+    never another known layout's size.
     """
 
-    def __init__(self, expected_size: int | None = None, firmware: str | None = None) -> None:
+    def __init__(
+        self,
+        expected_size: int | None = None,
+        firmware: str | None = None,
+        reported_by: str | None = None,
+    ) -> None:
         if expected_size is not None and expected_size not in LAYOUTS:
             raise PacketError(f"unknown realtime packet size {expected_size}")
         self._buf = bytearray()
         self.size: int | None = None
         self.expected = expected_size
         self.firmware = firmware
+        self.reported_by = reported_by  # who said the firmware, when it was not configured
         self.failed: str | None = None
 
     @property
@@ -409,6 +416,11 @@ class PacketFramer:
         expected = self.expected
         if expected is not None and size != expected:
             newer = size not in LAYOUTS and size > expected
+            if not newer and self.reported_by is not None:
+                self._fail(
+                    f"controller sends {size}-byte packets, but {self.reported_by} reports "
+                    f"software {self.firmware}, which streams {expected}-byte packets"
+                )
             if not newer:
                 what = f"firmware {self.firmware}" if self.firmware else "firmware"
                 self._fail(

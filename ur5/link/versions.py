@@ -21,6 +21,7 @@ __all__ = [
     "VersionError",
     "format_version",
     "is_e_series",
+    "parse_polyscope_reply",
     "parse_version",
     "stream_period",
 ]
@@ -29,6 +30,7 @@ Version = tuple[int, ...]
 CB3_PERIOD = 0.008  # s between packets: 125 Hz
 ESERIES_PERIOD = 0.002  # 500 Hz
 _TEXT = re.compile(r"^\s*(\d+)\.(\d+)(?:[.-](\d+))?(?:[.-](\d+))?\s*$")
+_POLYSCOPE = re.compile(r"URSoftware\s+(\d+\.\d+(?:[.-]\d+){0,2})\b")
 
 
 class VersionError(PporError, ValueError):
@@ -51,6 +53,16 @@ def parse_version(value: str | Version) -> Version:
     if match is None:
         raise VersionError(f"cannot read a UR software version from {value!r} (e.g. '5.12')")
     return tuple(int(part) for part in match.groups() if part is not None)
+
+
+def parse_polyscope_reply(reply: str) -> Version:
+    """The version in the dashboard's answer to ``PolyscopeVersion``, e.g. "URSoftware
+    5.12.2.1101534 (Jul 14 2022)" -> (5, 12, 2, 1101534); VersionError for any other line
+    (an old controller answers "could not understand: ...")."""
+    match = _POLYSCOPE.search(reply)
+    if match is None:
+        raise VersionError(f"the dashboard's PolyscopeVersion reply {reply!r} names no version")
+    return parse_version(match.group(1))
 
 
 def format_version(version: Version) -> str:
