@@ -43,17 +43,15 @@ COMMS = ("process", "thread")
 EMULATOR_PRIORITY = 20  # above the link process (11) and the actor's loop (10)
 
 
-def _firmware_text(firmware: str | tuple[int, ...] | float) -> str:
-    """The version as text. A float is taken as written (3.5 -> "3.5") for the callers that
-    still pass one; 3.10 cannot be given that way, so new code passes strings."""
-    if isinstance(firmware, tuple):
-        return format_version(firmware)
-    return format_version(parse_version(str(firmware)))
+def _firmware_text(firmware: str | tuple[int, ...]) -> str:
+    """The version as text for the emulator's command line; a float is refused (VersionError),
+    since 3.10 and 3.1 are the same float."""
+    return format_version(parse_version(firmware))
 
 
 @contextlib.contextmanager
 def local_emulator(
-    firmware: str | tuple[int, ...] | float,
+    firmware: str | tuple[int, ...],
     in_process: bool = False,
     limits: str = "physical",
     info: dict[str, Any] | None = None,
