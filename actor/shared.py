@@ -239,6 +239,7 @@ class StatsPump:
         return self
 
     def _loop(self) -> None:
+        keep_off_loop_core()
         if self.priority:
             set_realtime_priority(self.priority)
         while not self._stop.wait(self.period_s):
@@ -275,6 +276,18 @@ def bus_cores() -> set[int] | None:
         return None
     rest = set(range(os.cpu_count() or 1)) - os.sched_getaffinity(0)
     return rest or None
+
+
+def keep_off_loop_core() -> set[int] | None:
+    """Move the calling helper thread of the loop's process (stats pump, bus log forwarder)
+    onto the cores the loop may not use, when it is confined to some: as for the bus, their
+    system calls then never delay the loop's wake-up on its core, so a stall that the loop
+    core's probe shares is the host's, not ours. The cores it moved to, or None."""
+    rest = bus_cores()
+    if rest:
+        with contextlib.suppress(OSError):
+            os.sched_setaffinity(0, rest)  # 0: this thread only
+    return rest
 
 
 class BusProcess:
@@ -393,6 +406,7 @@ class BusProcess:
 
     def _forward_logs(self) -> None:
         """Log the bus's records here; at end-of-file the bus is gone: say so if unplanned."""
+        keep_off_loop_core()
         if self.priority:
             set_realtime_priority(self.priority)
         logs = self._logs
