@@ -115,6 +115,12 @@ KNOBS: tuple[Knob, ...] = (
     ),
     Knob("bc_ir", "bool", "scale off-policy updates by the mean weight (BC-IR)"),
     Knob("off_target_kl", "float|off", "stop the off-policy stage once an epoch's KL exceeds this"),
+    Knob(
+        "tv_adapt",
+        "float|off",
+        "GePPO's adaptive learning rate with this ε: ÷1.03 when an iteration's total "
+        "variation exceeds ε/2, ×1.03 under ε/4, or off",
+    ),
     Knob("recompute.gamma", "float", "discount γ"),
     Knob("recompute.lam", "float", "GAE λ (λ-decay starts from it)"),
     Knob("recompute.traj_horizon", "int", "steps in the value sampler's trajectory ratio", min=1),

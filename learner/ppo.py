@@ -10,6 +10,7 @@ gradients are tested against, ties included (torch's rule for min/max: half to e
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -20,6 +21,9 @@ from ppor.learner.presets import PPOConfig
 from ppor.learner.return_normalizer import ReturnNormalizer
 from ppor.policy.networks import _LOG_2PI, Agent, linear_layers, tanh_
 from ppor.replaymath.buffer import Batch
+
+# GePPO's adaptive learning rate stays within these factors of the schedule's
+_LR_MULTIPLIER_MIN, _LR_MULTIPLIER_MAX = 0.01, 10.0
 
 
 def normalize_advantages(adv: torch.Tensor) -> torch.Tensor:
@@ -172,6 +176,7 @@ class PPOUpdater:
         self.v_params = list(agent.v.parameters())
         self.opt = GroupAdam([self.pi_params, self.v_params], lr=cfg.lr, eps=cfg.adam_eps)
         self.returns = ReturnNormalizer(cfg.gamma)
+        self.lr_multiplier = 1.0  # GePPO's adaptive factor (``tv_adapt``); 1 when off
         grads = {
             id(p): g
             for group, views in zip(self.opt.groups, self.opt.grad_views, strict=True)
@@ -188,8 +193,22 @@ class PPOUpdater:
             self.agent.normalizer.update(batch.obs)
         if self.cfg.reward_scale:
             self.returns.update(batch.rewards, batch.seg_end)
+        lr = self.cfg.lr
         if self.cfg.lr_schedule == "linear":
-            self.opt.lr = self.cfg.lr * max(0.0, 1.0 - float(progress))
+            lr *= max(0.0, 1.0 - float(progress))
+        self.opt.lr = lr * self.lr_multiplier
+
+    def adapt_lr(self, tv: float) -> None:
+        """GePPO's rule on the iteration's total variation ``tv`` (``tv_adapt`` = ε): the
+        learning rate of the next iterations ÷1.03 above ε/2, ×1.03 below ε/4."""
+        eps = self.cfg.tv_adapt
+        if eps is None or not math.isfinite(tv):
+            return
+        if tv > eps / 2:
+            self.lr_multiplier /= 1.03
+        elif tv < eps / 4:
+            self.lr_multiplier *= 1.03
+        self.lr_multiplier = min(max(self.lr_multiplier, _LR_MULTIPLIER_MIN), _LR_MULTIPLIER_MAX)
 
     @property
     def reward_scale(self) -> float:
@@ -234,6 +253,8 @@ class PPOUpdater:
             logp, mb.logp_old, normalize_advantages(mb.adv), cfg.clip_range
         )
         entropy = ls_sum.mean() + 0.5 * (1.0 + _LOG_2PI) * k
+        # total variation to the policy the ratio is taken against, ½ E|r − 1| (GePPO)
+        stats.add("tv", (logp - mb.logp_old).exp_().sub_(1.0).abs_().mean().mul_(0.5))
         stats.add("policy_loss", pg_loss)
         stats.add("approx_kl", kl)
         stats.add("clip_fraction", clip_frac)
@@ -270,6 +291,7 @@ class PPOUpdater:
             "opt": self.opt.state_dict(),
             "lr": self.opt.lr,
             "returns": self.returns.state_dict(),
+            "lr_multiplier": self.lr_multiplier,
         }
 
     def load_state_dict(self, state: dict) -> None:
@@ -277,3 +299,4 @@ class PPOUpdater:
         self.opt.lr = float(state.get("lr", self.cfg.lr))
         if "returns" in state:
             self.returns.load_state_dict(state["returns"])
+        self.lr_multiplier = float(state.get("lr_multiplier", 1.0))

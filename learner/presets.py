@@ -54,6 +54,11 @@ class PPOConfig:
     # Stop the off-policy stage after an epoch whose mean approx KL(π_k ‖ π_θ) exceeds this
     # (None: run every epoch, as the paper). Not in the paper; see README.
     off_target_kl: float | None = None
+    # GePPO's learning-rate rule (Queeney et al., 2021), with this as its ε: after each
+    # iteration, ÷1.03 when the policy's total-variation distance from π_k exceeds ε/2, ×1.03
+    # when it is under ε/4 (None: off). The distance is ½ E|π_θ/π_k − 1| over the last
+    # stage's policy minibatches (off-policy: resampled to π_k). Not in the paper.
+    tv_adapt: float | None = None
     adam_eps: float = 1e-5  # baselines
     recompute: RecomputeConfig = field(default_factory=RecomputeConfig)
 
@@ -115,6 +120,7 @@ class PPOConfig:
                 "policy-sampler ρ cap must be > 0",
             ),
             (0 <= self.gamma <= 1 and 0 <= self.lam <= 1, "gamma and lambda must be in [0, 1]"),
+            (self.tv_adapt is None or self.tv_adapt > 0, "the TV target must be > 0"),
             (
                 self.off_value_minibatches is None or self.off_value_minibatches >= 1,
                 "off-policy value minibatches must be >= 1",

@@ -19,7 +19,7 @@ PROGRESS_FIELDS = [
     "explained_variance", "off_policy_loss", "off_value_loss", "off_approx_kl",
     "off_clip_fraction", "ess_frac_policy", "ess_frac_value", "off_epochs_run", "log_std",
     "lr", "reward_scale", "recompute_ms", "iteration_s", "steps_per_s", "wall_s",
-    "policy_steps", "value_steps", "learn_s",
+    "policy_steps", "value_steps", "learn_s", "tv", "off_tv", "lr_multiplier",
 ]  # fmt: skip
 # What learning cost, cumulative over the run: gradient steps of the policy (actor) and of the
 # value function (critics), and the learner's own seconds, collection left out.

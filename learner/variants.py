@@ -214,6 +214,11 @@ def iterate(
         stats.update(ready_stats)
         stats.update(off_policy_stage(updater, source, cfg))
     stats["log_std"] = mean_log_std(updater.agent, batch.obs)
+    # GePPO's rule measures the policy's move over the whole iteration: the last stage's TV
+    # is against π_k, the policy that began it
+    tv = stats.get("off_tv", stats.get("tv", float("nan")))
+    updater.adapt_lr(tv)
+    stats["lr_multiplier"] = updater.lr_multiplier
     return stats
 
 

@@ -31,6 +31,7 @@ NON_DEFAULT = {
     "state_std": True, "bc_ir": True, "off_target_kl": "0.05", "gamma": 0.98, "lam": 0.9,
     "traj_horizon": 3, "traj_clip": "off", "lambda_decay": False, "policy_rho_clip": "2",
     "off_value_minibatches": 5, "lambda_decay_every": 500, "vf_hidden": "256,256",
+    "tv_adapt": "0.03",
 }  # fmt: skip
 
 
@@ -325,3 +326,45 @@ def test_vf_hidden_widens_the_critic_and_travels_in_the_weights() -> None:
     assert torch.equal(copy.v(copy.normalizer(obs)), agent.v(agent.normalizer(obs)))
     # a config.json round trip keeps the widths
     assert PPOConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))).vf_hidden == (256, 256)
+
+
+def _small_batch(rng: np.random.Generator) -> Batch:
+    from ppor.bench.common import synthetic_batch
+
+    return synthetic_batch(200, 8, 2, 50, rng, 0)
+
+
+def test_tv_adapt_moves_the_learning_rate_the_way_geppos_rule_says() -> None:
+    cfg = dataclasses.replace(get_preset("ur5-replay"), tv_adapt=0.02, lr_schedule="linear")
+    updater = PPOUpdater(Agent(8, 2), cfg)
+    updater.adapt_lr(0.011)  # above ε/2: slower
+    assert updater.lr_multiplier == pytest.approx(1 / 1.03)
+    updater.adapt_lr(0.007)  # between ε/4 and ε/2: kept
+    assert updater.lr_multiplier == pytest.approx(1 / 1.03)
+    updater.adapt_lr(0.004)  # below ε/4: faster
+    updater.adapt_lr(0.004)
+    assert updater.lr_multiplier == pytest.approx(1.03)
+    batch = _small_batch(np.random.default_rng(0))
+    updater.observe(batch, progress=0.5)
+    assert updater.opt.lr == pytest.approx(cfg.lr * 0.5 * 1.03)
+    again = PPOUpdater(Agent(8, 2), cfg)
+    again.load_state_dict(updater.state_dict())
+    assert again.lr_multiplier == updater.lr_multiplier
+    off = PPOUpdater(Agent(8, 2), dataclasses.replace(cfg, tv_adapt=None))
+    off.adapt_lr(0.5)
+    assert off.lr_multiplier == 1.0
+
+
+def test_an_iteration_measures_its_tv_and_adapts_on_it() -> None:
+    """The stage's TV is ½ E|r − 1| of its policy steps; an ε far below it slows the rate."""
+    from ppor.learner.variants import iterate
+
+    cfg = dataclasses.replace(
+        get_preset("ur5-ppo10"), batch_size=200, minibatch_size=50, on_epochs=4, tv_adapt=1e-6
+    )
+    updater = PPOUpdater(Agent(8, 2), cfg)
+    stats = iterate(
+        updater, _small_batch(np.random.default_rng(1)), cfg, torch.Generator().manual_seed(0),
+        replay_ready=lambda: (_ for _ in ()).throw(AssertionError("ppo has no replay")),
+    )  # fmt: skip
+    assert stats["tv"] > 1e-6 and stats["lr_multiplier"] == pytest.approx(1 / 1.03)
