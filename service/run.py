@@ -310,7 +310,7 @@ class Service:
 
 def run_service(plan: ServicePlan, batch_size: int, show_status: bool = True) -> int:
     """Start everything, show the live status until the learner is done or Ctrl-C."""
-    from rich.console import Console
+    from rich.console import Console, Group
 
     def on_term(signum, frame):  # noqa: ARG001 - SIGTERM stops as cleanly as Ctrl-C
         raise KeyboardInterrupt
@@ -333,10 +333,17 @@ def run_service(plan: ServicePlan, batch_size: int, show_status: bool = True) ->
         if show_status:
             from rich.live import Live
 
-            from ppor.service.status import attach, render
+            from ppor.service.status import RunProgress, attach, render
 
             board = attach(svc.hub, plan.run)
-            live = Live(render(board.snapshot()), console=console, refresh_per_second=2)
+            progress = RunProgress(plan.steps)
+
+            def frame() -> Group:
+                snap = board.snapshot()
+                progress.update(snap, time.monotonic())
+                return Group(progress.line(), render(snap))
+
+            live = Live(frame(), console=console, refresh_per_second=2)
             live.start()
         reported: set[str] = set()
         while True:
@@ -360,7 +367,7 @@ def run_service(plan: ServicePlan, batch_size: int, show_status: bool = True) ->
                     f"{last_error_line(plan.out, role)}[/]"
                 )
             if live is not None:
-                live.update(render(board.snapshot()))
+                live.update(frame())
             time.sleep(0.5)
     except KeyboardInterrupt:
         console.print("[yellow]Ctrl-C: stopping the actors, learner and replay server...[/]")
@@ -373,10 +380,11 @@ def run_service(plan: ServicePlan, batch_size: int, show_status: bool = True) ->
         signal.signal(signal.SIGINT, already_stopping)
         signal.signal(signal.SIGTERM, already_stopping)
         if live is not None:
-            live.update(render(board.snapshot()))
+            live.update(frame())
             live.stop()
         codes = svc.stop_all()
-    console.print(f"exit codes: {codes}; logs in {plan.out / 'logs'}")
+    said = ", ".join(f"{role} {code}" for role, code in codes.items())
+    console.print(f"exit codes: {said}; logs in {plan.out / 'logs'}")
     failed = [r for r, c in codes.items() if c != 0]
     for role in failed:
         console.print(

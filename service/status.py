@@ -14,6 +14,7 @@ fleet row closes their table (`fleet_totals`).
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -28,6 +29,7 @@ from ppor.protocol.messages import Received, Receiver, Scalar, Stats
 from ppor.protocol.transport import Declaration, Transport
 
 LIVE, SILENT, DEAD = "LIVE", "SILENT", "DEAD"
+PIPE_WIDTH = 240  # columns of a snapshot printed into a file or a pipe
 STATE_STYLE = {LIVE: "bold green", SILENT: "bold yellow", DEAD: "bold red"}
 ROLE_ORDER = {"actor": 0, "replay": 1, "learner": 2}
 
@@ -299,11 +301,13 @@ def fmt(v: Scalar | None) -> str:
 
 
 def _details(row: ProcessRow, shown: set[str]) -> str:
+    """What a process reports beyond its columns, the non-zero values only: a counter at
+    zero says nothing an operator must act on (``--json``/Stats keep every value)."""
     quiet = QUIET.get(row.role, frozenset())
     extra = [
         (k, v)
         for k, v in sorted(row.values.items())
-        if k not in shown and k not in quiet and not k.startswith("refused.")
+        if k not in shown and k not in quiet and not k.startswith("refused.") and v not in (0, "")
     ]
     text = " ".join(f"{k}={fmt(v)}" for k, v in extra[:DETAILS_MAX])
     if len(extra) > DETAILS_MAX:
@@ -394,6 +398,73 @@ def _role_table(role: str, rows: list[ProcessRow]) -> Table:
     return table
 
 
+@dataclass
+class RunProgress:
+    """``ppor run``'s progress line: the learner's transitions of the run's target, the rate
+    over the last minute, the time left at that rate, and the actors' mean return now and
+    when the run passed each quarter of its target."""
+
+    target: int
+    window_s: float = 60.0
+    _samples: list[tuple[float, int]] = field(default_factory=list)
+    _quarters: dict[int, float] = field(default_factory=dict)
+    steps: int = 0
+    ret: float | None = None
+
+    def update(self, snapshot: Snapshot, now: float) -> None:
+        learners = [r for r in snapshot.rows if r.role == "learner"]
+        steps = [v for r in learners if isinstance(v := r.values.get("steps"), int)]
+        returns = [
+            float(v)
+            for r in snapshot.rows
+            if r.role == "actor" and isinstance(v := r.values.get("return_mean_100"), (int, float))
+            and v == v
+        ]  # fmt: skip
+        if returns:
+            self.ret = sum(returns) / len(returns)
+        if not steps:
+            return
+        self.steps = max(steps)
+        self._samples.append((now, self.steps))
+        while len(self._samples) > 2 and now - self._samples[0][0] > self.window_s:
+            self._samples.pop(0)
+        for q in (1, 2, 3):
+            if (
+                q not in self._quarters
+                and self.steps >= q * self.target / 4
+                and self.ret is not None
+            ):
+                self._quarters[q] = self.ret
+
+    @property
+    def rate(self) -> float:
+        """Transitions per second over the window (0 until two samples differ)."""
+        (t0, s0), (t1, s1) = self._samples[0], self._samples[-1]
+        return (s1 - s0) / (t1 - t0) if len(self._samples) > 1 and t1 > t0 else 0.0
+
+    def line(self) -> Text:
+        done = min(self.steps, self.target) / max(self.target, 1)
+        rate = self.rate if self._samples else 0.0
+        left = (self.target - self.steps) / rate if rate > 0 else None
+        eta = "-" if left is None else _clock(left)
+        text = Text.assemble(
+            ("progress ", "bold"),
+            f"{self.steps:,} / {self.target:,} transitions ({100 * done:.1f} %)  "
+            f"{rate:.1f}/s  ETA {eta}",
+        )
+        if self.ret is not None:
+            text.append(f"  return {self.ret:.1f}")
+            marks = [f"{25 * q} %: {r:.1f}" for q, r in sorted(self._quarters.items())]
+            if marks:
+                text.append(" (" + ", ".join(marks) + ")")
+        return text
+
+
+def _clock(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
 def render(snapshot: Snapshot) -> RenderableType:
     """The console: a header line and one table per role present."""
     counts = {s: sum(r.state == s for r in snapshot.rows) for s in (LIVE, SILENT, DEAD)}
@@ -446,7 +517,8 @@ def run_status(
         keys.check_id(run, "run id")
     except ValueError as e:
         raise PporError(str(e)) from None
-    console = Console()
+    # into a file or a pipe the tables keep their width (rich would squash them to 80 columns)
+    console = Console() if sys.stdout.isatty() else Console(width=PIPE_WIDTH)
     t0 = time.monotonic()
     try:
         transport = open_transport(

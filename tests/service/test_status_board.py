@@ -241,3 +241,35 @@ def test_actor_rows_show_their_weights_lag_and_a_fleet_row_adds_them_up() -> Non
     assert "fleet" not in out and "lag v" not in out
     assert with_weights_lag(one.snapshot().rows[0], None).values.get("weights_lag") is None
     assert fleet_totals([]) == {}
+
+
+def test_details_show_only_what_is_not_zero() -> None:
+    board = StatusBoard(RUN, clock=lambda: 0.0)
+    board.on_stats(received(stats("learner", "l0", 1, iteration=1, custom_probe=0,
+                                  sample_wait_s=0.0, other_probe=2)))  # fmt: skip
+    out = text_of(board.snapshot())
+    assert "other_probe=2" in out
+    assert "custom_probe" not in out and "sample_wait_s" not in out
+
+
+def test_ppor_runs_progress_line_gives_rate_eta_and_the_returns_at_each_quarter() -> None:
+    from ppor.service.status import RunProgress
+
+    now = [0.0]
+    board = StatusBoard(RUN, clock=lambda: now[0])
+    progress = RunProgress(target=1000)
+
+    def report(t: float, steps: int, ret: float) -> None:
+        now[0] = t
+        board.on_stats(received(stats("learner", "l0", 1, steps=steps)))
+        board.on_stats(received(stats("actor", "a0", 1, return_mean_100=ret)))
+        progress.update(board.snapshot(), t)
+
+    report(0.0, 0, -100.0)
+    assert "ETA -" in progress.line().plain
+    report(10.0, 300, -50.0)
+    report(20.0, 600, 10.0)
+    line = progress.line().plain
+    assert "600 / 1,000 transitions (60.0 %)" in line and "30.0/s" in line
+    assert "ETA 0:00:13" in line and "return 10.0" in line
+    assert "(25 %: -50.0, 50 %: 10.0)" in line
