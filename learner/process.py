@@ -323,6 +323,10 @@ class LearnerProcess(LearnerBus):
 
     def run_forever(self) -> None:
         """Learn until ``total_steps`` transitions were consumed or a stop arrives."""
+        log.info(
+            "learner up on run %s: waiting for batch %d (%d transitions) from the replay server",
+            self.run, self.last_batch + 1, self.cfg.batch_size,
+        )  # fmt: skip
         while not self._stop.is_set() and self.steps < self.spec.total_steps:
             self.state = "waiting for batch"
             msg = self.next_batch()

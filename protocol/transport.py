@@ -246,6 +246,12 @@ def make_config(
     except zenoh.ZError as e:
         where = f" in {config_file}" if config_file else ""
         raise TransportError(f"bad zenoh config{where}: {zenoh_reason(e, locate=in_file)}") from e
+    endpoints = listen_endpoints(cfg)
+    if len(set(endpoints)) < len(endpoints):
+        # a file written for a hub at 127.0.0.1 names it twice: zenoh would bind it twice
+        # and fail with "address in use" while nothing else listens there
+        unique = list(dict.fromkeys(endpoints))
+        cfg.insert_json5("listen/endpoints", json.dumps(unique))
     unreadable = unreadable_credential_files(cfg)
     if unreadable:
         raise TransportError(
@@ -338,6 +344,9 @@ class ZenohTransport(Transport):
             return cls(zenoh.open(cfg))
         except zenoh.ZError as e:
             why = zenoh_reason(e)
+            eps = listen_endpoints(cfg)
+            if "in use" in why.lower() and not any(ep in why for ep in eps):
+                why += f" (listening on {', '.join(eps) or 'nothing'})"  # which one failed
             if "Unable to connect" in why and uses_credentials(cfg):
                 # zenoh says nothing else when the hub refuses a certificate or password
                 why += " (or the hub refused this config's certificate, user or password)"
