@@ -96,21 +96,38 @@ def train(
     knobs: dict | None = None,
 ) -> None:
     """Train in one process (serial mode, no Zenoh): PPO, PPO with Replay or SAC."""
+    run_training(env, variant, steps, seed, out, preset, resume, threads, quiet, knobs)
+
+
+def run_training(
+    env: str | None = None,
+    variant: str | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
+    out: Path | None = None,
+    preset: str | None = None,
+    resume: bool = False,
+    threads: int = 1,
+    quiet: bool = False,
+    knobs: dict | None = None,
+) -> tuple[Path, list[dict]]:
+    """What ``ppor train`` does (and ``ppor.train`` from Python): the run folder and its
+    progress rows. ``knobs``: the learner flags by name (``lr``, ``off_minibatches``, ...)."""
     from ppor.learner.trainer import RunSpec
 
     if resume:
         if out is None:
             raise PporError("--resume needs --out: the run folder to continue")
         given = dict(env=env, variant=variant, seed=seed, preset=preset)
-        spec = resumed_spec(out, given, knobs or {}, steps)
+        spec = resumed_spec(Path(out), given, knobs or {}, steps)
     else:
         env = env or "fetchreach-dense"
         variant, name, cfg = build_train_config(env, variant, preset, knobs)
         seed = 0 if seed is None else seed
-        out = out or Path("runs") / f"{env.replace(':', '_')}-{variant}-s{seed}"
+        out = Path(out) if out else Path("runs") / f"{env.replace(':', '_')}-{variant}-s{seed}"
         spec = RunSpec(env, steps or 150_000, seed, str(out), cfg, name, threads)
     trainer = make_trainer(spec, resume=resume)
-    _run_with_progress(trainer, quiet)
+    return Path(spec.out), _run_with_progress(trainer, quiet)
 
 
 def resumed_spec(out: Path, given: dict, knobs: dict, steps: int | None):
@@ -156,7 +173,7 @@ def refuse_conflicts(folder: Path, saved: dict, given: dict) -> None:
             )
 
 
-def _run_with_progress(trainer, quiet: bool) -> None:
+def _run_with_progress(trainer, quiet: bool) -> list[dict]:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -201,6 +218,7 @@ def _run_with_progress(trainer, quiet: bool) -> None:
             + (f"success {success:.3f}, " if success == success else "")
             + f"wall {last['wall_s']:.1f}s"
         )
+    return rows
 
 
 def register(app: typer.Typer) -> None:
