@@ -48,11 +48,18 @@ class Knob:
             self.kind, str | None
         )
 
+    @property
+    def help_text(self) -> str:
+        """The help, saying where the value comes from when the flag is not given."""
+        if "default" in self.help or "preset" in self.help:
+            return self.help
+        return f"{self.help} (default: the preset's)"
+
     def typer_option(self) -> Any:
         if self.kind == "bool":
             name = self.option[2:]
-            return typer.Option(None, f"--{name}/--no-{name}", help=self.help)
-        return typer.Option(None, self.option, help=self.help, min=self.min)
+            return typer.Option(None, f"--{name}/--no-{name}", help=self.help_text)
+        return typer.Option(None, self.option, help=self.help_text, min=self.min)
 
     def parse(self, value: Any) -> Any:
         if self.kind == "ints":
