@@ -8,16 +8,23 @@ another schema, another protocol version, another run id, NaN and Inf in arrays,
 shapes, wrong dtypes, a replayed command, and weights whose finite parameters make the
 policy overflow. Then it reads the outcome off the processes themselves:
 
-- crashes: processes that exited (0);
-- applied: the actor's policy version and the replay server's buffer version never reach
-  the fuzz weights' (10^9 and up), no chunk of the fuzz actor is in the replay log, the
-  replayed command was refused, the learner kept iterating (0 each);
+- crashes: processes that exited with an error (0);
+- applied, each measured as the state change the message would cause (0 each): the
+  actor's policy version and the replay server's buffer version never reach the fuzz
+  weights' (10^9 and up); no chunk of the fuzz actor is in the replay log; every control
+  key gets spoiled ``stop`` commands, and no process stopped; the ack key gets spoiled
+  acks of every chunk (``through`` 2^62) while the replay server is held (SIGSTOP), so
+  the actor has chunks in flight, and its unacknowledged count did not fall; the replayed
+  command was refused; the learner kept iterating;
 - counted: the refusals each process reports by reason (``refused.<what>.<reason>``, what
-  ``ppor status`` shows), against the messages sent to it.
+  ``ppor status`` shows), against the messages sent to it, unclamped: a process that
+  counted more or fewer than it was sent shows as non-zero.
 """
 
 from __future__ import annotations
 
+import os
+import signal
 import tempfile
 import time
 from collections import Counter
@@ -126,8 +133,11 @@ def _templates(run: str, obs_dim: int, act_dim: int) -> dict[str, bytes]:
         "chunk": enc.encode(chunk),
         "weights": enc.encode(weights),
         "weights_overflow": enc.encode(overflow),
-        "ack": enc.encode(RolloutAck(actor_id="a0", seqs=np.array([1], np.int64))),
+        # every chunk stored (chunk numbers start high: µs since the epoch): applied, it
+        # would empty the actor's resend queue
+        "ack": enc.encode(RolloutAck(actor_id="a0", seqs=np.zeros(0, np.int64), through=2**62)),
         "control": enc.encode(Control(command="checkpoint")),
+        "stop": enc.encode(Control(command="stop")),
         "stats": enc.encode(Stats(role="learner", process_id="fuzz", weights_version=-1)),
     }
 
@@ -194,23 +204,31 @@ def run_fuzz(seed: int, out: Path | None) -> dict[str, Any]:
                     client.publish(key, p, block=True)
                 sent[key] += 1
 
+        # first, while nothing else is sent: the held replay server would take a burst of
+        # weights at its resume, and keep only the newest (the rest neither applied nor
+        # counted)
+        acks = corpus(t["ack"], run, None, t["chunk"], rng)
+        unacked = _with_replay_held(
+            svc, latest, lambda: fire(keys.acks(run, "a0"), acks),
+            lambda: client.publish(keys.acks(run, "a0"), t["ack"], block=True),
+        )  # fmt: skip
+        time.sleep(2.0)  # the replay server back at work
         spoil = {
             "chunk": (keys.rollouts(run, FUZZ_ACTOR), "obs", t["weights"]),
             "weights": (keys.weights(run), "norm_mean", t["chunk"]),
-            "ack": (keys.acks(run, "a0"), None, t["chunk"]),
         }
         for kind, (key, arr, other) in spoil.items():
             fire(key, corpus(t[kind], run, arr, other, rng))
         fire(keys.weights(run), [("overflow", t["weights_overflow"])])
         for role, pid in (("actor", "a0"), ("learner", "learner"), ("replay", "replay")):
-            fire(keys.control(run, role, pid), corpus(t["control"], run, None, t["ack"], rng))
+            fire(keys.control(run, role, pid), corpus(t["stop"], run, None, t["ack"], rng))
         # a command applied once, then the same bytes again: the second must be refused
         fire(keys.control(run, "learner", "learner"), [("valid", t["control"])] * 2)
         queries = corpus(t["chunk"], run, None, t["ack"], rng)
         for key in (keys.sample(run), keys.batch_query(run), keys.transitions(run)):
             fire(key, queries, query=True)
         time.sleep(6.0)  # the processes' next Stats
-        crashes = svc.exited()
+        exited = svc.exited()
         after = {r: _refused(v) for r, v in latest.items()}
         deltas = {
             r: {k: n - before.get(r, {}).get(k, 0) for k, n in after.get(r, {}).items()}
@@ -245,7 +263,13 @@ def run_fuzz(seed: int, out: Path | None) -> dict[str, Any]:
         "bench": "fuzz",
         "messages_sent": sum(sent.values()),
         "keys": len(sent),
-        "crashes": len(crashes),
+        "crashes": sum(code != 0 for code in exited.values()),
+        "stops_applied": sum(code == 0 for code in exited.values()),
+        "acks_applied": unacked[2] - unacked[1],
+        "ack_check_sees_a_valid_ack": int(unacked[3] > unacked[2]),
+        # the actor's chunks in flight at the bad acks, and its acknowledged count before
+        # them, after them, and after one valid ack
+        "actor_unacked_and_acked_at_acks": list(unacked),
         "weights_applied": int((a.get("policy_version") or 0) >= FUZZ_VERSION)
         + int((rep.get("buffer_version") or 0) >= FUZZ_VERSION),
         "fuzz_chunks_stored": fuzz_chunks,
@@ -253,13 +277,47 @@ def run_fuzz(seed: int, out: Path | None) -> dict[str, Any]:
         "overflow_weights_refused_actor": int(a.get("weights_refused_non_finite") or 0),
         "learner_kept_iterating": int(iteration1 > iteration0),
         **{f"refused_{r}": k for r, k in refused_total.items()},
-        "refusals_uncounted": sum(max(0, expected[r] - refused_total[r]) for r in expected),
+        "refusals_uncounted": sum(abs(expected[r] - refused_total[r]) for r in expected),
+        **{f"refusals_expected_{r}": n for r, n in expected.items()},
         **{f"refused_{r}_by_reason": d for r, d in deltas.items()},
         "status_shows_refusals": int(status_text.count("refused ") >= 3),
         "exit_codes_at_stop": codes,
         "folder": str(folder),
         "sent_by_key": dict(sent),
     }
+
+
+def _with_replay_held(
+    svc: Any,
+    latest: dict[str, dict[str, Any]],
+    send: Callable[[], None],
+    valid: Callable[[], None],
+) -> tuple[int, int, int, int]:
+    """``send`` while the replay server is stopped (SIGSTOP), once the actor has a chunk in
+    flight that nothing else can acknowledge: (its unacknowledged chunks then, and its count
+    of chunks acknowledged before, after ``send``, and after one ``valid`` ack). An applied
+    bad ack raises the second count; the valid one must raise the third, so the check can
+    see an ack applied."""
+    pid = svc.procs["replay"].pid
+
+    def actor(name: str) -> int:
+        return int(latest.get("actor", {}).get(name) or 0)
+
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        deadline = time.monotonic() + 30
+        while actor("unacked") == 0 and time.monotonic() < deadline:
+            time.sleep(0.25)  # the actor's next chunk (an episode, 6 s) goes unacknowledged
+        time.sleep(1.5)  # a Stats of the actor after any ack already in the air
+        unacked, before = actor("unacked"), actor("acked")
+        send()
+        time.sleep(2.5)  # the actor's next Stats
+        after = actor("acked")
+        valid()
+        time.sleep(2.5)
+        return unacked, before, after, actor("acked")
+    finally:
+        os.kill(pid, signal.SIGCONT)
 
 
 def _render_text(renderable: Any) -> str:
