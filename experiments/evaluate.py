@@ -337,16 +337,21 @@ def _render(env: Any, first: bool) -> np.ndarray:
         return _first_render(env)
 
 
+# The __del__ of renderers that fail half-built without libOSMesa: mujoco's GLContext (the
+# reacher's renderer) and Gymnasium's OffScreenViewer (FetchReach's)
+HALF_BUILT_DELS = ("GLContext.__del__", "OffScreenViewer.__del__")
+
+
 @contextlib.contextmanager
 def _quiet_half_built_gl_contexts() -> Iterator[None]:
-    """The first render's failure stays one line: mujoco's ``GLContext`` that failed to
-    make its context (no libOSMesa) raises again from its ``__del__`` when freed, which
-    Python prints as a traceback ("Exception ignored in"). Freed here, that one is dropped;
-    every other unraisable exception still goes to the usual hook."""
+    """The first render's failure stays one line: a renderer that failed to make its GL
+    context (no libOSMesa) raises again from its ``__del__`` when freed, which Python prints
+    as a traceback ("Exception ignored in"). Freed here, those are dropped; every other
+    unraisable exception still goes to the usual hook."""
     hook = sys.unraisablehook
 
     def filtered(u: Any) -> None:
-        if getattr(u.object, "__qualname__", "") != "GLContext.__del__":
+        if getattr(u.object, "__qualname__", "") not in HALF_BUILT_DELS:
             hook(u)
 
     sys.unraisablehook = filtered

@@ -165,12 +165,17 @@ main()
 """
 
 
-def test_a_renderer_that_cannot_start_is_one_line_and_no_traceback(ur5_run, tmp_path) -> None:
-    """Without libOSMesa, mujoco's half-built GLContext raises again from its __del__ when it
-    is freed; the user still sees the one error line, nothing after it."""
+@pytest.mark.parametrize("which", ["ur5_run", "fetch_run"])
+def test_a_renderer_that_cannot_start_is_one_line_and_no_traceback(
+    which: str, request: pytest.FixtureRequest, tmp_path: Path
+) -> None:
+    """Without libOSMesa, a half-built renderer (mujoco's GLContext for the reacher,
+    Gymnasium's OffScreenViewer for FetchReach) raises again from its __del__ when it is
+    freed; the user still sees the one error line, nothing before or after it."""
+    run = request.getfixturevalue(which)
     gif = tmp_path / "none.gif"
     proc = subprocess.run(
-        [sys.executable, "-c", NO_OSMESA, str(ur5_run), "--episodes", "1", "--video", str(gif)],
+        [sys.executable, "-c", NO_OSMESA, str(run), "--episodes", "1", "--video", str(gif)],
         capture_output=True, text=True, timeout=120, env={**ENV, "MUJOCO_GL": "osmesa"},
     )  # fmt: skip
     assert proc.returncode == 2, proc.stderr
