@@ -168,7 +168,7 @@ class StallProbe:
     watch_cpu: int | None = None  # the loop's core, whose steal counter the probe follows
     period_s: float = 0.001
     threshold_s: float = 0.003
-    capacity: int = 8192
+    capacity: int = 65536  # a 2 ms probe on a stolen core can see 14 stalls a second
     stalls: list[Event] = field(default_factory=list)
     steals: list[Event] = field(default_factory=list)  # the watched core's counter moving
     dropped: int = 0  # stalls and steals beyond ``capacity`` (counted, not kept)
@@ -321,12 +321,18 @@ EVENT_RING = 256  # overrun events each loop keeps (clock._CycleRecorder, actor.
 
 
 def refusal(probe: StallProbe, core_probe: StallProbe | None = None) -> str | None:
-    """Why the probes' stalls cannot attribute anything (a probe not real-time), or None."""
+    """Why the probes' stalls cannot attribute anything, or None: a probe not real-time, or
+    one whose log filled (every event after that would pass for own)."""
     for what, p in (("the other core's probe", probe), ("the loop core's probe", core_probe)):
         if p is not None and not p.realtime:
             return (
                 f"{what} ran under {p.policy or 'an unknown policy'}, not SCHED_FIFO: its "
                 "stalls would be its own scheduling, not the host's (needs CAP_SYS_NICE)"
+            )
+        if p is not None and p.dropped:
+            return (
+                f"{what} kept only {p.capacity} stalls and {p.capacity} steals ({p.dropped} "
+                "dropped): later events would pass for own"
             )
     return None
 

@@ -237,6 +237,10 @@ def test_a_probe_not_real_time_refuses_to_attribute() -> None:
     rep = attribution_report("overruns", events, fifo, core_probe=core)
     assert "loop core's probe" in rep["overruns_attribution_refused"]
     assert rep["overruns_core"] is None
+    # a probe whose log filled cannot explain what came after: refused too
+    core.policy, core.dropped = "SCHED_FIFO", 5
+    rep = attribution_report("overruns", events, fifo, core_probe=core)
+    assert "5 dropped" in rep["overruns_attribution_refused"] and rep["overruns_own"] is None
 
 
 @pytest.mark.promise
