@@ -130,8 +130,18 @@ def test_ppor_run_exits_nonzero_and_shows_the_failing_childs_error(tmp_path) -> 
 
 def _cores(pid: int) -> set[frozenset[int]]:
     """The distinct core sets of every thread of process `pid`."""
-    tids = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
-    return {frozenset(os.sched_getaffinity(t)) for t in tids}
+    return set(_thread_cores(pid).values())
+
+
+def _thread_cores(pid: int) -> dict[str, frozenset[int]]:
+    """Each thread of process `pid`, by ``comm:tid`` (the main thread: ``main``)."""
+    out = {}
+    for t in os.listdir(f"/proc/{pid}/task"):
+        tid = int(t)
+        with open(f"/proc/{pid}/task/{t}/comm") as fh:
+            name = "main" if tid == pid else f"{fh.read().strip()}:{tid}"
+        out[name] = frozenset(os.sched_getaffinity(tid))
+    return out
 
 
 @pytest.mark.skipif(
@@ -139,9 +149,10 @@ def _cores(pid: int) -> set[frozenset[int]]:
     reason="needs two cores to keep apart",
 )
 def test_the_loop_core_holds_the_actor_alone(tmp_path) -> None:
-    """With a loop core, every thread of the actor keeps to it, and every thread of every
-    other process of the run (learner, replay server, the actor's bus, the hub's) keeps off
-    it, from its first thread on: nothing else's kernel work delays the loop's wake-ups."""
+    """With a loop core, the actor's loop keeps to it, and every thread of every other
+    process of the run (learner, replay server, the actor's bus, the hub's) keeps off it,
+    from its first thread on; so do the actor's own helper threads (stats pump, bus log
+    forwarder): nothing else's kernel work delays the loop's wake-ups."""
     own = os.sched_getaffinity(0)
     loop = max(own)
     rest = frozenset(own - {loop})
@@ -152,7 +163,11 @@ def test_the_loop_core_holds_the_actor_alone(tmp_path) -> None:
     try:
         watch.wait(lambda: watch.get("actor", "steps", 0) > 0, 90, "the actor acting")
         bus = int(watch.get("actor", "bus_pid"))
-        assert _cores(svc.procs["actor"].pid) == {frozenset({loop})}
+        actor = _thread_cores(svc.procs["actor"].pid)
+        assert actor["main"] == {loop}  # the loop
+        assert set(actor.values()) <= {frozenset({loop}), rest}, actor
+        # the stats pump and the bus log forwarder (Python does not name OS threads here)
+        assert sum(c == rest for c in actor.values()) >= 2, actor
         for pid in (svc.procs["learner"].pid, svc.procs["replay"].pid, bus):
             assert _cores(pid) == {rest}
         assert frozenset(os.sched_getaffinity(0)) == rest  # the hub's threads start here
