@@ -84,9 +84,10 @@ def test_the_arm_samples_at_125_hz_on_a_500_hz_stream() -> None:
         t0 = arm.tick().time
         times = [arm.tick().time for _ in range(25)]
         # 8 ms of controller time apart, not one packet's 2 ms; a late sample (a loaded host)
-        # is followed by an earlier one, back on the schedule
+        # is followed by an earlier one, back on the schedule. The first step can be shorter:
+        # the schedule is the controller's 8 ms grid, which the first sample joins
         steps = np.diff([t0, *times])
-        assert np.all(steps > 0) and times[-1] - t0 >= 25 * 0.008 - 0.002, steps
+        assert np.all(steps > 0) and times[-1] - times[0] >= 24 * 0.008 - 0.002, steps
         assert np.sum(np.isclose(steps, 0.008)) >= len(steps) / 3, steps
         assert comm.stats.stream_period == pytest.approx(0.002)
 
