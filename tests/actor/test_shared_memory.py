@@ -240,32 +240,45 @@ def _params(manifest: list[tuple[str, tuple[int, ...]]], value: float) -> dict[s
     return {k: np.full(s, value, np.float32) for k, s in manifest}
 
 
-def _write_versions(name: str, manifest: list, n: int) -> None:
-    """Writer process: versions 1..n as fast as it can, every number in one equal to it."""
+def _write_versions(name: str, manifest: list, n_max: int, enough: Any, last: Any) -> None:
+    """Writer process: versions 1, 2, ... as fast as it can, every number in one equal to it,
+    until the reader says it has read enough (or ``n_max``); ``last`` is the final version."""
     block = ActorBlock.attach(name)
     out = WeightsOut(block)
     meta = {"hidden": "64,64", "state_std": False}
     d = block.obs_dim
-    for v in range(1, n + 1):
+    v = 0
+    while v < n_max and not (v > 0 and enough.is_set()):
+        v += 1
         x = v / 8.0  # exact in float32; a policy whose log-std stays below exp's overflow
         out.write(v, v, v, v, meta, _params(manifest, x), np.full(d, x), np.full(d, x), x)
         if v % 4 == 0:
             time.sleep(0.0005)  # some versions land mid-copy, some between takes
+    last.value = v
     del out
     block.close()
 
 
 def test_the_weights_double_buffer_never_yields_a_torn_parameter_set() -> None:
-    n = 3000
+    # The writer runs until the reader has taken 50 versions and copied 100 raw records while
+    # it wrote, so a slow spawn or a slow first take on a loaded machine cannot end the race
+    # before it has been run; then the reader must still get the writer's very last version.
+    n_max = 1_000_000
     block = ActorBlock.create(8, 2, ring_rows=16)
     slot = SharedPolicySlot(block)
-    proc = SPAWN.Process(target=_write_versions, args=(block.name, _manifest(), n), daemon=True)
+    enough, last = SPAWN.Event(), SPAWN.Value("q", 0)
+    args = (block.name, _manifest(), n_max, enough, last)
+    proc = SPAWN.Process(target=_write_versions, args=args, daemon=True)
     proc.start()
     seen: list[int] = []
     raw = 0
     try:
         deadline = time.monotonic() + 120
-        while (not seen or seen[-1] < n) and time.monotonic() < deadline:
+        while time.monotonic() < deadline:
+            if not enough.is_set() and len(seen) >= 50 and raw >= 100:
+                enough.set()
+            if enough.is_set() and not proc.is_alive() and seen and seen[-1] == last.value:
+                break
             seg = slot._seg
             got = seg.record.read() if seg is not None else None
             if got is not None:  # the record itself, copied while the writer writes
@@ -289,8 +302,10 @@ def test_the_weights_double_buffer_never_yields_a_torn_parameter_set() -> None:
             proc.kill()
         slot.close()
         block.close()
-    assert seen and seen[-1] == n and seen == sorted(set(seen))
-    assert len(seen) > 20 and raw > 100, "too few versions read while the writer ran"
+    assert enough.is_set(), f"only {len(seen)} versions taken, {raw} records copied in 120 s"
+    assert 0 < last.value < n_max, "the writer never saw the reader's signal"
+    assert seen and seen[-1] == last.value and seen == sorted(set(seen))
+    assert seen[-1] - seen[0] + 1 > len(seen), "the writer never outran the reader"
     s = slot.stats()
     assert s["weights_copies"] == len(seen) and s["weights_copy_max_ms"] > 0
     assert set(s) <= {k for k, _ in LOOP_STATS}
