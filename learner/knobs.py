@@ -107,6 +107,12 @@ KNOBS: tuple[Knob, ...] = (
     ),
     Knob("lr", "float", "Adam learning rate"),
     Knob("lr_schedule", "str", "learning-rate schedule: constant, or linear (to 0 at the end)"),
+    Knob(
+        "lr_anneal_steps",
+        "int",
+        "transitions over which the linear schedule reaches 0 (default: the run's)",
+        min=1,
+    ),
     Knob("adam_eps", "float", "Adam epsilon (baselines 1e-5, torch 1e-8)"),
     Knob("ent_coef", "float", "entropy bonus coefficient"),
     Knob("clip_range", "float", "PPO ratio clip ε"),

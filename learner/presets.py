@@ -48,6 +48,10 @@ class PPOConfig:
     # scaling), in the learner: the buffer keeps raw rewards.
     reward_scale: bool = False
     lr_schedule: str = "constant"  # or "linear": to 0 over the run's transitions (baselines)
+    # Transitions over which the linear schedule reaches 0 (None: the run's own length). A
+    # 40k screen with 150000 here learns at the rates of a 150k run's first 40k. Not in the
+    # paper.
+    lr_anneal_steps: int | None = None
     log_std_min: float | None = None  # floor of the policy's log-std; None: none
     state_std: bool = False  # log-std from the policy network instead of a free parameter
     bc_ir: bool = False  # scale off-policy updates by the buffer's mean weight (BC-IR)
@@ -69,6 +73,11 @@ class PPOConfig:
     @property
     def lam(self) -> float:
         return self.recompute.lam
+
+    def schedule_progress(self, collected: int, run_steps: int) -> float:
+        """The learning-rate schedule's fraction for a batch that begins after ``collected``
+        of a run's ``run_steps`` transitions."""
+        return collected / (self.lr_anneal_steps or run_steps)
 
     @property
     def minibatches_per_off_epoch(self) -> int:

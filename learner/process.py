@@ -273,7 +273,8 @@ class LearnerProcess(LearnerBus):
             return self.source, {}
 
         self.state = "on-policy"
-        progress = max(0, msg.total_transitions - len(batch)) / self.spec.total_steps
+        before = max(0, msg.total_transitions - len(batch))
+        progress = self.cfg.schedule_progress(before, self.spec.total_steps)
         stats: dict[str, Any] = iterate(
             self.updater,
             batch,

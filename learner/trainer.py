@@ -174,11 +174,12 @@ class Trainer:
         n = min(self.cfg.batch_size, self.spec.total_steps - self.collector.total_steps)
         return n if n >= self.cfg.minibatch_size else 0
 
-    def _iterate(self, n: int, progress_frac: float) -> dict[str, float]:
+    def _iterate(self, n: int) -> dict[str, float]:
         """Collect ``n`` transitions and learn from them; the iteration's statistics."""
+        progress = self.cfg.schedule_progress(self.collector.total_steps, self.spec.total_steps)
         batch, _ = self.collector.collect(n, policy_version=self.iteration)
         t0 = time.perf_counter()
-        stats = self.variant.iterate(batch, progress_frac)
+        stats = self.variant.iterate(batch, progress)
         self.learn_s += time.perf_counter() - t0
         return stats
 
@@ -197,8 +198,7 @@ class Trainer:
                 n = self._next_chunk()
                 if n == 0:
                     break
-                progress_frac = self.collector.total_steps / self.spec.total_steps
-                stats = self._iterate(n, progress_frac)
+                stats = self._iterate(n)
                 self.iteration += 1
                 dt = time.perf_counter() - t0
                 row = {

@@ -51,7 +51,7 @@ class SACTrainer(Trainer):
     def _next_chunk(self) -> int:
         return min(self.cfg.batch_size, self.spec.total_steps - self.collector.total_steps)
 
-    def _iterate(self, n: int, progress_frac: float) -> dict[str, float]:
+    def _iterate(self, n: int) -> dict[str, float]:
         cfg, c, learner = self.cfg, self.collector, self.variant
         for _ in range(n):
             self.actor.uniform = c.total_steps < cfg.learning_starts

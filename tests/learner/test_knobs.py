@@ -31,7 +31,7 @@ NON_DEFAULT = {
     "state_std": True, "bc_ir": True, "off_target_kl": "0.05", "gamma": 0.98, "lam": 0.9,
     "traj_horizon": 3, "traj_clip": "off", "lambda_decay": False, "policy_rho_clip": "2",
     "off_value_minibatches": 5, "lambda_decay_every": 500, "vf_hidden": "256,256",
-    "tv_adapt": "0.03",
+    "tv_adapt": "0.03", "lr_anneal_steps": 150000,
 }  # fmt: skip
 
 
@@ -253,6 +253,19 @@ def test_linear_lr_schedule_anneals_with_progress() -> None:
     const = PPOUpdater(agent, PPOConfig(lr=1e-3))
     const.observe(b, 0.25)
     assert const.opt.lr == pytest.approx(1e-3)
+
+
+def test_lr_anneal_steps_sets_the_schedules_length_apart_from_the_runs() -> None:
+    # A 40k screen with a 150k schedule learns at a 150k run's rates: 20k in, 13 % annealed.
+    assert PPOConfig().schedule_progress(20_000, 40_000) == 0.5
+    long = PPOConfig(lr=1e-3, lr_schedule="linear", lr_anneal_steps=150_000)
+    assert long.schedule_progress(20_000, 40_000) == pytest.approx(20_000 / 150_000)
+    up = PPOUpdater(Agent(3, 2), long)
+    up.observe(_batch(np.random.default_rng(0)), long.schedule_progress(20_000, 40_000))
+    assert up.opt.lr == pytest.approx(1e-3 * (1 - 20_000 / 150_000))
+    # past its horizon the schedule holds at 0, and a run longer than it learns no more
+    up.observe(_batch(np.random.default_rng(1)), long.schedule_progress(200_000, 300_000))
+    assert up.opt.lr == 0.0
 
 
 def test_policy_rho_cap_bounds_the_largest_draw_probability() -> None:
