@@ -40,10 +40,18 @@ class VariantSpec:
 
 
 def parse_variants(text: str) -> list[VariantSpec]:
-    out = []
+    """``LABEL=BASE FLAGS`` or ``BASE``, comma-separated. A piece that starts with a digit
+    and names no label continues the flag value before it (``--vf-hidden 256,256``)."""
+    tokens: list[str] = []
     for token in (t.strip() for t in text.split(",")):
         if not token:
             continue
+        if tokens and "=" not in token and token[0].isdigit() and " " in tokens[-1]:
+            tokens[-1] += "," + token
+        else:
+            tokens.append(token)
+    out = []
+    for token in tokens:
         label, _, rest = token.partition("=")
         words = rest.split() if rest else [label]
         out.append(VariantSpec(label.strip(), words[0], tuple(words[1:])))
