@@ -70,7 +70,7 @@ def actor(
 ) -> None:
     """Run the real-time actor: act with the newest weights, stream rollouts to the replay
     server, publish cycle-time stats; Ctrl-C or a stop command stops the arm cleanly."""
-    from ppor.actor.process import ActorOptions, run_actor
+    from ppor.actor.loop_side.process import ActorOptions, run_actor
 
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")

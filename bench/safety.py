@@ -35,8 +35,10 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
-from ppor.actor.loop import ActorLoop, EnvPaced, LoopConfig, PolicyHandle, PolicySlot
-from ppor.actor.rows import ChunkWriter
+from ppor.actor.loop_side.loop import ActorLoop, LoopConfig
+from ppor.actor.loop_side.pacing import EnvPaced
+from ppor.actor.loop_side.policy_slot import PolicyHandle, PolicySlot
+from ppor.actor.loop_side.rollouts import ChunkWriter
 from ppor.bench.bad_actions import KINDS, BadPolicy, schedule
 from ppor.bench.common import report
 from ppor.clock import REALTIME_SWITCH_INTERVAL_S

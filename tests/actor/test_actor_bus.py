@@ -111,7 +111,7 @@ def counting(payload, *args, **kw):
     return got
 
 messages.decode = counting  # what every Receiver in this process calls
-from ppor.actor.process import ActorOptions, ActorProcess
+from ppor.actor.loop_side.process import ActorOptions, ActorProcess
 
 opts = ActorOptions(clock="realtime", run=sys.argv[1], actor_id="d1", connect=[sys.argv[2]],
                     max_steps=int(sys.argv[3]), run_dir=Path(sys.argv[4]), flush_s=2.0)

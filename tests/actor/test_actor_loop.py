@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 import torch
 
-from ppor.actor.feeder import WeightsFeeder
-from ppor.actor.loop import OVERRUN_PHASES, ActorLoop, LoopConfig, PolicyHandle, PolicySlot
+from ppor.actor.bus_side.feeder import WeightsFeeder
+from ppor.actor.loop_side.loop import ActorLoop, LoopConfig
+from ppor.actor.loop_side.policy_slot import AgentOffers, PolicyHandle, PolicySlot
+from ppor.actor.loop_side.telemetry import OVERRUN_PHASES
 from ppor.clock import FastClock, RealtimeClock
 from ppor.envs.registry import make_env
 from ppor.policy.networks import Agent
@@ -174,7 +176,7 @@ def test_weights_swap_between_cycles(ur5: gym.Env) -> None:
     assert s["swaps"] == 2 and s["policy_version"] == 1
     # one timed swap (a0 had no stamp): from its stamp to row k+1's act, inside the run
     elapsed_ms = (time.monotonic_ns() - stamped[0]) / 1e6
-    assert loop.latencies == 1 and 0.0 < s["weights_latency_max_ms"] <= elapsed_ms
+    assert loop.telemetry.latencies == 1 and 0.0 < s["weights_latency_max_ms"] <= elapsed_ms
     assert s["weights_latency_p50_ms"] == s["weights_latency_max_ms"]
 
 
@@ -264,7 +266,7 @@ def test_nan_weights_are_refused_and_never_reach_the_policy(ur5: gym.Env) -> Non
     learner, actor = hub.transport(), hub.transport()
     stop = threading.Event()
     slot = PolicySlot()
-    feeder = WeightsFeeder(actor, RUN, slot, 8, 2, stop, query_every_s=60.0)
+    feeder = WeightsFeeder(actor, RUN, AgentOffers(slot), 8, 2, stop, query_every_s=60.0)
     try:
         bad = agent_to_weights(agent_for(ur5, 50), 3, iteration=3)
         name = next(iter(bad.params))
@@ -310,7 +312,8 @@ def test_recycled_agents_never_change_under_the_loop(ur5: gym.Env) -> None:
     learner, actor = hub.transport(), hub.transport()
     stop = threading.Event()
     slot = PolicySlot()
-    feeder = WeightsFeeder(actor, RUN, slot, 8, 2, stop, query_every_s=60.0)
+    offers = AgentOffers(slot)
+    feeder = WeightsFeeder(actor, RUN, offers, 8, 2, stop, query_every_s=60.0)
     enc = Encoder(RUN, "learner/l0")
     probe = np.random.default_rng(0).normal(size=(16, 8)).astype(np.float32)
     acts = np.zeros((16, 2), np.float32)
@@ -329,7 +332,7 @@ def test_recycled_agents_never_change_under_the_loop(ur5: gym.Env) -> None:
             np.testing.assert_allclose(
                 current.agent.evaluate(probe, acts)[0], expected[current.version], atol=1e-6
             )
-        assert len({id(a) for a in feeder._pool}) == len(feeder._pool) <= 4
+        assert len({id(a) for a in offers._pool}) == len(offers._pool) <= 4
     finally:
         stop.set()
         feeder.close()
@@ -350,8 +353,8 @@ def test_an_overrun_names_the_phase_its_time_went_to(ur5: gym.Env) -> None:
     slot.offer(PolicyHandle(agent_for(ur5, 61), 0, 0))
     loop = ActorLoop(env, RealtimeClock(0.02), slot, out, config=LoopConfig(dt=0.02, seed=9))
     loop.run(10)
-    events, phases = loop.overrun_events(), loop.overrun_phases()
-    assert len(events) == len(phases) == loop.overruns >= 1
+    events, phases = loop.telemetry.overrun_events(), loop.telemetry.overrun_phases()
+    assert len(events) == len(phases) == loop.telemetry.overruns >= 1
     (due, late), ph = max(zip(events, phases, strict=True), key=lambda e: e[0][1])
     assert set(ph) == set(OVERRUN_PHASES)
     parts = ("tail", "swap", "act", "env", "wait")

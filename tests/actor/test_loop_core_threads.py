@@ -18,8 +18,8 @@ confine = sys.argv[1] == "confined"
 loop_core = max(os.sched_getaffinity(0))
 if confine:
     os.sched_setaffinity(0, {loop_core})
-from ppor.actor.block import ActorBlock
-from ppor.actor.shared import StatsPump
+from ppor.actor.loop_side.stats_pump import StatsPump
+from ppor.actor.shared_memory import ActorBlock
 block = ActorBlock.create(3, 2, ring_rows=16)
 pump = StatsPump(block, lambda: {"steps": 1}, period_s=0.01).start()
 time.sleep(0.3)  # it has published a few times

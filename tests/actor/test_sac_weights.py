@@ -9,8 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from ppor.actor.block import ActorBlock, WeightsOut
-from ppor.actor.shared import SharedPolicySlot
+from ppor.actor.bus_side.weights_out import WeightsOut
+from ppor.actor.loop_side.shared_policy_slot import SharedPolicySlot
+from ppor.actor.shared_memory import ActorBlock
 from ppor.policy.architecture import architecture_of
 from ppor.policy.sac_networks import SACActingPolicy, SACAgent
 from ppor.policy.weights import build_policy, sac_to_weights, weights_to_agent

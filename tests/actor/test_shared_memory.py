@@ -16,17 +16,19 @@ import numpy as np
 import pytest
 import torch
 
-from ppor.actor.block import (
+from ppor.actor.bus_side.assembler import ChunkAssembler
+from ppor.actor.bus_side.weights_out import WeightsOut
+from ppor.actor.loop_side.loop import ActorLoop, LoopConfig
+from ppor.actor.loop_side.policy_slot import PolicyHandle, PolicySlot
+from ppor.actor.loop_side.rollouts import RingRollouts
+from ppor.actor.loop_side.shared_policy_slot import SharedPolicySlot
+from ppor.actor.shared_memory import (
     LOOP_GEN,
     LOOP_STATS,
     ActorBlock,
-    WeightsOut,
     decode_stats,
     encode_stats,
 )
-from ppor.actor.loop import ActorLoop, LoopConfig, PolicyHandle, PolicySlot
-from ppor.actor.rows import ChunkAssembler, RingRollouts
-from ppor.actor.shared import SharedPolicySlot
 from ppor.clock import FastClock
 from ppor.envs.registry import make_env
 from ppor.ipc.ring import RowRing

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ppor.actor.outbox import ChunkAudit
+from ppor.actor.bus_side.outbox import ChunkAudit
 from ppor.bench.fleet import row_accounting
 from ppor.errors import PporError
 from ppor.protocol.chunk_log import ChunkLog

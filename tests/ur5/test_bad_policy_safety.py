@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 from ur5_link_support import emulator, link, wait_for
 
-from ppor.actor.loop import ActorLoop
+from ppor.actor.loop_side.loop import ActorLoop
 from ppor.bench.bad_actions import KINDS, BadPolicy
 from ppor.bench.safety import (
     BOX_LIMIT_M,

@@ -14,8 +14,8 @@ from collections.abc import Iterator
 import pytest
 from ur5_link_support import emulator, link
 
+from ppor.actor.loop_side.process import build_env
 from ppor.actor.options import ActorOptions
-from ppor.actor.process import build_env
 from ppor.ur5.link.communicator import LinkConfig, LinkError, UR5Communicator
 from ppor.ur5.link.dashboard import DashboardServer
 from ppor.ur5.link.versions import VersionError, parse_polyscope_reply

@@ -1,19 +1,22 @@
-"""The actor process: the RT loop on the main thread, everything networked in a child.
+"""The actor's loop process: the RT loop on the main thread, everything networked in a child.
 
 Two processes, so that nothing networked runs on the control loop's time (no GIL, no
 scheduler slot shared with it):
 
-- this one: `ActorLoop` (env step, policy inference on one torch thread, pacing), at
-  SCHED_FIFO when paced; beside it only a stats thread (`shared.StatsPump`, the loop's
-  percentiles about once a second) and a thread that sleeps until the bus logs something;
-- the bus process (`actor.bus`): the Zenoh session, liveliness and Stats (`Node`),
+- this one (``actor.loop_side``): `ActorLoop` (env step, policy inference on one torch
+  thread, pacing), at SCHED_FIFO when paced; beside it only a stats thread
+  (`stats_pump.StatsPump`, the loop's percentiles about once a second) and a thread that
+  sleeps until the bus logs something (`bus_handle.BusProcess`);
+- the bus process (``actor.bus_side``): the Zenoh session, liveliness and Stats (`Node`),
   weights (`WeightsFeeder`: decode, validate), control, and the rollouts
   (`ReliableOutbox`: encode, publish, acks, resends, the backpressure bound).
 
-They share one block of memory (`actor.block`): rollout rows loop -> bus through a ring
-(`rows.RingRollouts` / `rows.ChunkAssembler`), weights bus -> loop through seqlocked
-per-architecture segments (`shared.SharedPolicySlot` copies a new version into a spare
-pooled Agent at a cycle boundary), stop and pause as words, and the loop's stats record.
+They share one block of memory, laid out with who writes what in ``actor.shared_memory``:
+rollout rows loop -> bus through a ring (`rollouts.RingRollouts` here,
+`bus_side.assembler.ChunkAssembler` there), weights bus -> loop through seqlocked
+per-architecture segments (`shared_policy_slot.SharedPolicySlot` copies a new version into
+a spare pooled Agent at a cycle boundary), stop and pause as words, and the loop's stats
+record.
 
 If the bus process dies, the loop goes on with the weights it has and says so in its log;
 rows wait in the ring (and then the loop holds at an episode end as for a full outbox). If
@@ -36,11 +39,14 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from ppor.actor.block import PAUSED, ActorBlock
-from ppor.actor.loop import ActorLoop, EnvPaced, LoopConfig, Pacer
+from ppor.actor.loop_side.bus_handle import BusProcess, SharedStop
+from ppor.actor.loop_side.loop import ActorLoop, LoopConfig
+from ppor.actor.loop_side.pacing import EnvPaced, Pacer
+from ppor.actor.loop_side.rollouts import RingRollouts
+from ppor.actor.loop_side.shared_policy_slot import SharedPolicySlot
+from ppor.actor.loop_side.stats_pump import StatsPump
 from ppor.actor.options import ActorOptions
-from ppor.actor.rows import RingRollouts
-from ppor.actor.shared import BusProcess, SharedPolicySlot, SharedStop, StatsPump
+from ppor.actor.shared_memory import PAUSED, ActorBlock
 from ppor.clock import (
     REALTIME_SWITCH_INTERVAL_S,
     FastClock,
@@ -208,7 +214,7 @@ class ActorProcess:
         self.loop = ActorLoop(
             self.env,
             pacer,
-            self.slot,  # type: ignore[arg-type]
+            self.slot,
             self.rollouts,
             actor_id=self.actor_id,
             config=LoopConfig(
@@ -298,8 +304,8 @@ class ActorProcess:
         opts = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self.opts).items()}
         doc = {"actor_id": self.actor_id, "options": opts, "stats": self.values()}
         if self.loop is not None:  # for stall attribution by `ppor bench service`
-            doc["overrun_events_ns"] = self.loop.overrun_events()
-            doc["overrun_phases_ns"] = self.loop.overrun_phases()
+            doc["overrun_events_ns"] = self.loop.telemetry.overrun_events()
+            doc["overrun_phases_ns"] = self.loop.telemetry.overrun_phases()
         if self.gc is not None:
             doc["gc_pause_events_ns"] = self.gc.events()
         path = self.opts.run_dir / f"actor-{self.actor_id}.json"

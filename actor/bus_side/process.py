@@ -1,14 +1,15 @@
 """The actor's bus process: everything networked, so that none of it runs on the loop's time.
 
-A child of the actor (started with ``spawn`` by :class:`~ppor.actor.shared.BusProcess`; it
-imports no torch), it owns the Zenoh session and all that rides on it:
+A child of the actor's loop process (started with ``spawn`` by
+:class:`~ppor.actor.loop_side.bus_handle.BusProcess`, through ``bus_side.entry``; it imports
+no torch), it owns the Zenoh session and all that rides on it:
 
 - the `Node`: liveliness token and Stats about once a second, made of the loop's numbers
   (the ``stats`` record the actor process writes) and this process's own;
 - the weights subscription and the ``weights_latest`` query (`WeightsFeeder`'s decoding and
   validation; refused and stale weights are counted as before); a valid version is written
-  into the shared weights segment (:class:`~ppor.actor.block.WeightsOut`) with its send and
-  arrival times; the loop copies it into an Agent at its next cycle;
+  into the shared weights segment (:class:`~ppor.actor.bus_side.weights_out.WeightsOut`) with
+  its send and arrival times; the loop copies it into an Agent at its next cycle;
 - Control: stop, pause and resume become words of the block the loop reads;
 - the rollouts: `ChunkAssembler` cuts the loop's ring rows into chunks, `ReliableOutbox`
   encodes, publishes, resends and takes acks; while the outbox is full the ring is not
@@ -38,7 +39,12 @@ import time
 from multiprocessing.connection import Connection
 from typing import Any
 
-from ppor.actor.block import (
+from ppor.actor.bus_side.assembler import ChunkAssembler
+from ppor.actor.bus_side.feeder import WeightsFeeder
+from ppor.actor.bus_side.outbox import ChunkAudit, ReliableOutbox
+from ppor.actor.bus_side.weights_out import WeightsOut
+from ppor.actor.options import ActorOptions
+from ppor.actor.shared_memory import (
     ACKED,
     BUS_PID,
     OUTBOX_LEN,
@@ -47,16 +53,11 @@ from ppor.actor.block import (
     STOP,
     UNACKED,
     ActorBlock,
-    WeightsOut,
 )
-from ppor.actor.feeder import WeightsFeeder
-from ppor.actor.options import ActorOptions
-from ppor.actor.outbox import ChunkAudit, ReliableOutbox
-from ppor.actor.rows import ChunkAssembler
 from ppor.clock import clear_realtime_priority
 from ppor.errors import PporError
 from ppor.protocol import keys
-from ppor.protocol.messages import CONTROL_REPLAY_WINDOW, Control, Receiver, Weights, refusal_counts
+from ppor.protocol.messages import CONTROL_REPLAY_WINDOW, Control, Receiver, refusal_counts
 from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
 
@@ -64,35 +65,6 @@ log = logging.getLogger("ppor.actor")
 
 POLL_S = 0.005  # how often the ring is looked at: a chunk leaves at most this late
 TERM_GRACE_S = 10.0  # after SIGTERM, on top of --flush, before the bus gives up on the actor
-
-
-class SharedWeightsFeeder(WeightsFeeder):
-    """The feeder of the bus: a valid version goes into shared memory, not into an Agent."""
-
-    def __init__(
-        self, transport: Transport, run: str, out: WeightsOut, *args: Any, **kw: Any
-    ) -> None:
-        self.out = out
-        super().__init__(transport, run, out, *args, **kw)
-
-    PROBES = False  # the loop tries each policy after its copy (`SharedPolicySlot.take`)
-
-    def _deliver(self, w: Weights, iteration: int, t_ns: int | None) -> None:
-        before = self.out.generation
-        gen = self.out.write(
-            w.version,
-            iteration,
-            t_ns,
-            time.monotonic_ns(),
-            w.meta,
-            w.params,
-            w.norm_mean,
-            w.norm_var,
-            w.norm_count,
-        )
-        if gen != before:
-            hidden = w.meta.get("hidden", "64,64")
-            log.info("weights v%d: architecture %s (generation %d)", w.version, hidden, gen)
 
 
 class _Requests:
@@ -155,7 +127,7 @@ class Bus:
             resend_s=opts.resend_s, audit=self.audit,
         )  # fmt: skip
         self.weights = WeightsOut(block)
-        self.feeder = SharedWeightsFeeder(
+        self.feeder = WeightsFeeder(
             transport, opts.run, self.weights, block.obs_dim, block.act_dim, requests.stop
         )
         self.assembler = ChunkAssembler(block.ring, actor_id, self.outbox)

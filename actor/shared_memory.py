@@ -1,49 +1,86 @@
-"""The shared memory between the actor's RT loop and its bus process, and who writes what.
+"""The shared-memory contract of the actor's two processes: what is where, who writes it, when.
 
-One block (:class:`ActorBlock`), created by the actor process for its env's dimensions and
-attached by the bus process; every word and record in it has exactly one writer:
+The actor is two processes on one host (``actor.loop_side``: the real-time loop;
+``actor.bus_side``: Zenoh, weights feeder, outbox). They share nothing but what this module
+lays out, and every word, record and row in it has exactly one writer:
 
-- header: magic, layout version, obs/act dims, ring capacity, stats size (the creator;
-  an attach checks magic, version and stats size);
-- bus words (the bus): ``stop`` and ``paused`` (Control commands, SIGTERM of the bus),
-  ``weights_gen`` (the newest weights generation, see below), the bus pid, and the
-  outbox's ``acked``/``unacked``/``outbox_len``/``sent``/``resent`` counters;
-- loop words (the actor): ``loop_gen``, the weights generation the loop has attached
-  (older ones may then be removed);
-- ``stats``: a :class:`~ppor.ipc.seqlock.SeqlockRecord` of the loop's numbers in the fixed
-  order of :data:`LOOP_STATS` (NaN: absent), summarised about once a second by a thread of
-  the actor process and published as Stats by the bus;
-- ``ring``: a :class:`~ppor.ipc.ring.RowRing` of :func:`~ppor.actor.rows.row_fields` rows,
-  loop to bus.
+- the block (:class:`ActorBlock`), created by the loop's process for its env's dimensions
+  before it starts the bus, attached by the bus; removed by its creator at exit:
 
-Weights live in segments of their own (:class:`WeightsSegment`), created by the bus, one
-per *generation*: a generation is one architecture (hidden widths, state-dependent std,
-log-std floor, the parameters' names and shapes). Its header names the architecture (JSON,
-written once, before the generation is announced); its seqlocked record (8-byte words,
-bit-exact) holds one version: version, iteration, the envelope's send time, the bus's
-arrival time, the normaliser (count, mean, var) and every parameter as float32, in the
-manifest's order. New weights of the same architecture overwrite the record (the loop only
-ever wants the newest); another architecture makes a new segment and bumps ``weights_gen``.
-The bus removes a segment once ``loop_gen`` has passed it.
+  - header (the creator, once, at create; an attach checks magic, version and stats size):
+    magic, layout version, obs/act dims, ring capacity, stats size;
+  - bus words (the bus, any time; the loop reads them once per cycle): ``STOP`` and
+    ``PAUSED`` (Control commands, SIGTERM of the bus), ``WEIGHTS_GEN`` (the newest weights
+    generation, set after its first version is in), ``BUS_PID``, and the outbox's
+    ``ACKED``/``UNACKED``/``OUTBOX_LEN``/``SENT`` counters (every pump, about 5 ms);
+  - loop words (the loop, when it attaches a generation): ``LOOP_GEN``, the generation it
+    uses; the bus then removes the older segments;
+  - ``stats``: a :class:`~ppor.ipc.seqlock.SeqlockRecord` of the loop's numbers in the fixed
+    order of :data:`LOOP_STATS` (NaN: absent), written about once a second by the loop
+    process's stats thread (never by the loop itself), read by the bus for its Stats;
+  - ``ring``: a :class:`~ppor.ipc.ring.RowRing` of :func:`row_fields` rows, one written per
+    cycle by the loop (the head), read and released by the bus (the tail) once its chunk is
+    in the outbox. A row's ``flags`` say ``END`` (this row ends its chunk) or ``SEAL`` (no
+    data: the chunk before it ended, after a stop);
+
+- the weights segments (:class:`WeightsSegment`), created by the bus, one per *generation*:
+  a generation is one architecture (hidden widths, state-dependent std, log-std floor, the
+  parameters' names and shapes). Its header names the architecture (JSON, written once,
+  before the generation is announced in ``WEIGHTS_GEN``); its seqlocked record (8-byte
+  words, bit-exact) holds one version: version, iteration, the envelope's send time, the
+  bus's arrival time, the normaliser (count, mean, var) and every parameter as float32, in
+  the manifest's order. The bus overwrites the record with each new version of the same
+  architecture (the loop only ever wants the newest) from its feeder's thread; the loop
+  copies it out at a cycle boundary, and a torn copy is retried at the next one. The bus
+  removes a segment once ``LOOP_GEN`` has passed it, and every one at its exit.
+
+Neither process ever waits on the other through this memory: the loop's per-cycle reads
+are a few loads, and its write is one ring row. The pipe between them (``ready``,
+``finish``, log records) is never used per cycle.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import threading
+import struct
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from ppor.actor.rows import row_fields
-from ppor.ipc.ring import RowRing
+from ppor.ipc.ring import Field, RowRing
 from ppor.ipc.segment import Segment
 from ppor.ipc.seqlock import SeqlockRecord
 from ppor.policy.architecture import ARCH_KEYS
 
+# ---------------------------------------------------------------------------------- ring rows
+END, SEAL = 1, 2  # flags of a ring row
+
+
+def row_fields(obs_dim: int, act_dim: int) -> list[Field]:
+    """The ring row of one transition: the scalars first and adjacent (one `struct` call
+    writes them all, :data:`ROW_SCALARS`), then the arrays."""
+    return [
+        ("chunk_seq", "<i8", ()),
+        ("policy_version", "<i8", ()),
+        ("episode_id", "<i8", ()),
+        ("reward", "<f4", ()),
+        ("logp_mu", "<f4", ()),
+        ("terminated", "|b1", ()),
+        ("truncated", "|b1", ()),
+        ("flags", "u1", ()),
+        ("obs", "<f4", (obs_dim,)),
+        ("next_obs", "<f4", (obs_dim,)),
+        ("action", "<f4", (act_dim,)),
+    ]
+
+
+ROW_SCALARS = struct.Struct("<qqqff??B")  # chunk_seq ... flags, as laid out by row_fields
+
+
+# ---------------------------------------------------------------------------------- stats
 # the loop's numbers, in record order; (name, integer?)
 LOOP_STATS: tuple[tuple[str, bool], ...] = (
     *((k, True) for k in ("cycles", "steps", "episodes", "halts", "chunks", "held", "overruns")),
@@ -98,6 +135,7 @@ def decode_stats(v: NDArray[np.float64]) -> dict[str, float | int]:
     return out
 
 
+# ---------------------------------------------------------------------------------- the block
 # bus words, loop words (indices of 8-byte words in their cache lines)
 STOP, PAUSED, WEIGHTS_GEN, BUS_PID, ACKED, UNACKED, OUTBOX_LEN, SENT = range(8)
 LOOP_GEN = 0
@@ -287,64 +325,3 @@ class WeightsSegment:
         self.shm.close()
         if self.owner:
             self.shm.unlink()
-
-
-class WeightsOut:
-    """The bus's side: one version at a time into the current generation's segment."""
-
-    def __init__(self, block: ActorBlock) -> None:
-        self.block = block
-        self.generation = int(block.bus[WEIGHTS_GEN])
-        self._segments: dict[int, WeightsSegment] = {}
-        self._key: tuple[Any, ...] | None = None
-        self._out: NDArray[np.uint64] | None = None
-        self._lock = threading.Lock()  # the feeder's thread writes, the bus's main one collects
-        self.written = 0
-
-    def write(
-        self,
-        version: int,
-        iteration: int,
-        sent_ns: int | None,
-        arrived_ns: int,
-        meta: Mapping[str, Any],
-        params: Mapping[str, NDArray[Any]],
-        mean: NDArray[Any],
-        var: NDArray[Any],
-        count: float,
-    ) -> int:
-        """Publish a validated version; its generation (new if the architecture changed)."""
-        with self._lock:
-            arch = architecture_meta(meta)
-            manifest: Manifest = [(k, tuple(int(x) for x in a.shape)) for k, a in params.items()]
-            key = (json.dumps(arch, sort_keys=True), tuple(manifest))
-            if key != self._key:
-                self.generation += 1
-                name = self.block.segment_name(self.generation)
-                seg = WeightsSegment.create(
-                    name, self.generation, self.block.obs_dim, self.block.act_dim, arch, manifest
-                )
-                self._segments[self.generation] = seg
-                self._key = key
-                self._out = np.zeros(seg.words, np.uint64)
-            seg = self._segments[self.generation]
-            assert self._out is not None
-            seg.pack(self._out, version, iteration, sent_ns, arrived_ns, params, mean, var, count)
-            seg.record.write(self._out)
-            self.block.bus[WEIGHTS_GEN] = self.generation  # after its first version is in
-            self.written += 1
-            return self.generation
-
-    def collect(self) -> None:
-        """Remove the segments of generations the loop has moved past."""
-        seen = int(self.block.loop[LOOP_GEN])
-        with self._lock:
-            for g in [g for g in self._segments if g < seen]:
-                self._segments.pop(g).close()
-
-    def close(self) -> None:
-        """Remove every segment (the loop keeps its mapping of the one it uses)."""
-        with self._lock:
-            for seg in self._segments.values():
-                seg.close()
-            self._segments.clear()

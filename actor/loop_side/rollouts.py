@@ -1,4 +1,4 @@
-"""Where the RT loop's rows go: into chunks in this process, or through a shared ring.
+"""Where the RT loop's rows go: into chunks in this process, or through the shared ring.
 
 The loop hands every transition to a `Rollouts` with one non-blocking `write` per cycle,
 saying whether the row ends its chunk (episode end, `chunk_max` rows, a lockstep batch
@@ -8,19 +8,16 @@ implementations number chunks from a base and keep what they cannot hand over ye
 row is ever dropped:
 
 - `ChunkWriter` fills a chunk's preallocated arrays and puts the finished `RolloutChunk` in
-  an in-process outbox (tests, the serial path);
-- `RingRollouts` writes each row into a `RowRing` in shared memory, tagged with its chunk's
-  seq and a flag: END (this row ends the chunk) or SEAL (no data: the chunk before it
-  ended). `ChunkAssembler`, in the bus process, turns those rows back into exactly the
-  chunks `ChunkWriter` would have made (same boundaries, seqs, episode ids and rows) and
-  releases ring rows only once the outbox took their chunk: a full outbox fills the ring,
-  which holds the loop.
+  an in-process outbox (tests, the safety bench);
+- `RingRollouts` writes each row into the shared `RowRing` (``actor.shared_memory``),
+  tagged with its chunk's seq and a flag: END (this row ends the chunk) or SEAL (no data:
+  the chunk before it ended). The bus process's `bus_side.assembler.ChunkAssembler` turns
+  those rows back into exactly the chunks `ChunkWriter` would have made.
 """
 
 from __future__ import annotations
 
 import collections
-import logging
 import struct
 import time
 from typing import Any, Protocol
@@ -28,34 +25,11 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from ppor.actor.histogram import Histogram
-from ppor.ipc.ring import Field, RowRing
+from ppor.actor.loop_side.histogram import Histogram
+from ppor.actor.shared_memory import END, ROW_SCALARS, SEAL
+from ppor.ipc.ring import RowRing
 from ppor.protocol.messages import RolloutChunk
 
-log = logging.getLogger("ppor.actor.rows")
-
-END, SEAL = 1, 2  # flags of a ring row
-
-
-def row_fields(obs_dim: int, act_dim: int) -> list[Field]:
-    """The ring row of one transition: the scalars first and adjacent (one `struct` call
-    writes them all), then the arrays."""
-    return [
-        ("chunk_seq", "<i8", ()),
-        ("policy_version", "<i8", ()),
-        ("episode_id", "<i8", ()),
-        ("reward", "<f4", ()),
-        ("logp_mu", "<f4", ()),
-        ("terminated", "|b1", ()),
-        ("truncated", "|b1", ()),
-        ("flags", "u1", ()),
-        ("obs", "<f4", (obs_dim,)),
-        ("next_obs", "<f4", (obs_dim,)),
-        ("action", "<f4", (act_dim,)),
-    ]
-
-
-_SCALARS = struct.Struct("<qqqff??B")  # chunk_seq ... flags, as laid out by row_fields
 SAMPLE_EVERY = 8  # rows between two timed writes (timing costs about what it measures)
 
 
@@ -71,6 +45,7 @@ class Rollouts(Protocol):
     chunks: int  # chunks closed so far
     next_seq: int  # the seq of the chunk being filled
     pending: int  # rows in that chunk so far
+    held_what: str  # what `held` keeps: "chunks" or "rows"
 
     @property
     def held(self) -> collections.deque[Any]: ...
@@ -210,7 +185,7 @@ class RingRollouts:
         self._row = memoryview(s.view(np.uint8))
         at = {name: off for name, (_, off, *_) in ring.dtype.fields.items()}
         self._scalars, self._flags_at = at["chunk_seq"], at["flags"]
-        assert at["flags"] - at["chunk_seq"] == _SCALARS.size - 1, "row_fields changed"
+        assert at["flags"] - at["chunk_seq"] == ROW_SCALARS.size - 1, "row_fields changed"
         self.write_hist = Histogram(bin_ns=1_000, bins=10_000)  # 1 µs bins up to 10 ms
 
     @property
@@ -226,7 +201,7 @@ class RingRollouts:
         self._next_obs[:] = next_obs
         self._action[:] = action
         flag = END if end else 0
-        _SCALARS.pack_into(self._row, self._scalars, self.next_seq, version, episode, reward,
+        ROW_SCALARS.pack_into(self._row, self._scalars, self.next_seq, version, episode, reward,
                            logp, terminated, truncated, flag)  # fmt: skip
         self._push()
         self.rows += 1
@@ -267,94 +242,3 @@ class RingRollouts:
             out["row_write_p50_us"], out["row_write_p99_us"] = p50 * 1e3, p99 * 1e3
             out["row_write_max_us"] = h.max_ns / 1e3
         return out
-
-
-class ChunkAssembler:
-    """The bus's side of the ring: complete chunks out of the rows, into `outbox`.
-
-    `pump` reads new rows, cuts them at END/SEAL flags and puts each chunk; a chunk the
-    outbox refuses is kept and offered first next time, and its rows stay unreleased, so a
-    full outbox fills the ring and never drops a row.
-    """
-
-    def __init__(self, ring: RowRing, actor_id: str, outbox: Outbox, read_max: int = 4096) -> None:
-        self.ring = ring
-        self.actor_id = actor_id
-        self.outbox = outbox
-        self.read_max = read_max
-        self._rows = np.zeros(0, ring.dtype)  # read, not yet cut into a chunk
-        self._ready: tuple[RolloutChunk, int] | None = None  # refused once: (chunk, rows)
-        self.chunks = 0
-        self.rows = 0
-        self.refused = 0
-        self.seq_errors = 0
-
-    @property
-    def waiting(self) -> int:
-        """Rows read or in the ring that are not yet in an accepted chunk."""
-        return self.ring.head - self.ring.tail
-
-    def pump(self) -> int:
-        """Hand every complete chunk to the outbox while it takes them; chunks handed."""
-        new = self.ring.read_new(self.read_max)
-        if len(new):
-            self._rows = np.concatenate([self._rows, new]) if len(self._rows) else new
-        handed = 0
-        while True:
-            if self._ready is None:
-                self._ready = self._cut()
-                if self._ready is None:
-                    return handed
-            chunk, used = self._ready
-            if chunk is not None and not self.outbox.put(chunk):
-                self.refused += 1
-                return handed
-            self._ready = None
-            self._rows = self._rows[used:]
-            self.ring.release(used)
-            if chunk is not None:
-                handed += 1
-                self.chunks += 1
-                self.rows += len(chunk)
-
-    def _cut(self) -> tuple[RolloutChunk | None, int] | None:
-        rows = self._rows
-        ends = np.flatnonzero(rows["flags"] & (END | SEAL))
-        if len(ends) == 0:
-            return None
-        j = int(ends[0])
-        n = j + 1 if rows["flags"][j] & END else j
-        if n == 0:  # a seal with no rows before it: nothing to send
-            return None, j + 1
-        part = rows[:n]
-        seq = int(part["chunk_seq"][0])
-        if np.any(part["chunk_seq"] != seq) or (
-            rows["flags"][j] & SEAL and rows["chunk_seq"][j] != seq
-        ):
-            self.seq_errors += 1
-            log.error("ring rows of chunk %d carry other chunk seqs (a bug): sent as one", seq)
-        chunk = RolloutChunk(
-            actor_id=self.actor_id,
-            chunk_seq=seq,
-            obs=np.ascontiguousarray(part["obs"]),
-            next_obs=np.ascontiguousarray(part["next_obs"]),
-            action=np.ascontiguousarray(part["action"]),
-            reward=np.ascontiguousarray(part["reward"]),
-            terminated=np.ascontiguousarray(part["terminated"]),
-            truncated=np.ascontiguousarray(part["truncated"]),
-            logp_mu=np.ascontiguousarray(part["logp_mu"]),
-            policy_version=np.ascontiguousarray(part["policy_version"]),
-            episode_id=np.ascontiguousarray(part["episode_id"]),
-        )
-        return chunk, j + 1
-
-    def drained(self) -> bool:
-        """Every row the loop wrote is in a chunk the outbox took."""
-        return self._ready is None and self.ring.head == self.ring.tail
-
-    def stats(self) -> dict[str, int]:
-        return {
-            "ring_rows_waiting": self.waiting,
-            "ring_chunks": self.chunks,
-            "ring_refused": self.refused,
-        }

@@ -1,12 +1,14 @@
-"""At-least-once delivery of rollout chunks, on a thread of its own.
+"""At-least-once delivery of rollout chunks, on a thread of the bus process.
 
-The RT loop calls `put`, which only appends to a bounded queue (no I/O, no waiting). The
-sender thread encodes and publishes each chunk on `keys.rollouts(run, actor_id)` and keeps
-its payload until a `RolloutAck` that covers its `chunk_seq` arrives; chunks unacked for
+The bus's `ChunkAssembler` calls `put`, which only appends to a bounded queue (no I/O,
+no waiting), so a full outbox is known at once and leaves the rows in the ring. The sender
+thread encodes and publishes each chunk on `keys.rollouts(run, actor_id)` and keeps its
+payload until a `RolloutAck` that covers its `chunk_seq` arrives; chunks unacked for
 `resend_s` are published again, backing off (x2 per resend, at most `max_resend_s`) so a
 replay server that is down is not flooded. Receivers de-duplicate by `chunk_seq`. The
 capacity bounds the chunks queued plus those unacked, so a replay server that is down for
-long makes `put` say "full" (the loop then holds) instead of growing memory without bound.
+long makes `put` say "full" (the ring fills, and the loop then holds) instead of growing
+memory without bound.
 """
 
 from __future__ import annotations
@@ -19,7 +21,6 @@ import threading
 import time
 from pathlib import Path
 
-from ppor.clock import set_realtime_priority
 from ppor.protocol import keys
 from ppor.protocol.chunk_log import ChunkLog
 from ppor.protocol.codec import MessageError
@@ -56,7 +57,7 @@ _SEQ = struct.Struct("<q")
 
 
 class ReliableOutbox:
-    """Publish chunks, resend until acked; `put` is safe to call from the RT thread."""
+    """Publish chunks, resend until acked; `put` never blocks, on any thread."""
 
     def __init__(
         self,
@@ -69,7 +70,6 @@ class ReliableOutbox:
         max_resend_s: float = 8.0,
         poll_s: float = 0.02,
         resend_batch: int = 64,
-        priority: int = 0,
         audit: ChunkAudit | None = None,
     ) -> None:
         self.transport = transport
@@ -80,7 +80,6 @@ class ReliableOutbox:
         self.max_resend_s = max_resend_s
         self.poll_s = poll_s
         self.resend_batch = resend_batch  # most resends per round, so acks keep flowing
-        self.priority = priority  # SCHED_FIFO priority of the sender thread (0: normal)
         self.audit = audit
         self.key = keys.rollouts(run, actor_id)
         self.encoder = Encoder(run, f"actor/{actor_id}")
@@ -105,7 +104,7 @@ class ReliableOutbox:
         self._thread = threading.Thread(target=self._run, name="ppor-actor-outbox", daemon=True)
         self._thread.start()
 
-    # ---- RT side ------------------------------------------------------------------------------
+    # ---- producer side ---------------------------------------------------------------------------
     def put(self, chunk: RolloutChunk) -> bool:
         """Queue a chunk for sending; False (nothing queued) when at capacity."""
         with self._lock:
@@ -154,8 +153,6 @@ class ReliableOutbox:
 
     # ---- sender thread -----------------------------------------------------------------------
     def _run(self) -> None:
-        if self.priority:
-            log.debug("outbox thread: %s", set_realtime_priority(self.priority))
         while not self._stop.is_set():
             self._wake.wait(self.poll_s)
             self._wake.clear()
