@@ -1,107 +1,62 @@
-"""CLI registration of ``ppor actor`` (the real-time actor process of the service)."""
+"""CLI registration of ``ppor actor`` (the real-time actor process of the service).
+
+Its flags are the fields of `ActorOptions` made with `options.flag` (``actor.options``):
+`with_actor_flags` turns each into a typer option (its flag, type, default, help and
+bounds), and the command receives them as one `ActorOptions`.
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import inspect
 import logging
-from pathlib import Path
+import typing
+from collections.abc import Callable
+from typing import Any
 
 import typer
 
+from ppor.actor.options import ActorOptions, Flag
 from ppor.errors import PporError
-from ppor.protocol.run_folder import DEFAULT_RUN
 
 
-def actor(
-    robot: str = typer.Option("sim", "--robot", help="sim (MuJoCo) or ur5 (a real UR5/emulator)."),
-    host: str | None = typer.Option(None, "--host", help="UR controller address (--robot ur5)."),
-    port: int = typer.Option(30003, "--port", help="UR controller realtime port (--robot ur5)."),
-    dashboard_port: int = typer.Option(
-        29999, "--dashboard-port", help="UR dashboard port, for unlocking protective stops."
-    ),
-    state: str = typer.Option(
-        "realtime", "--state", help="UR state source: realtime, rtde or auto (RTDE if there)."
-    ),
-    rtde_port: int = typer.Option(30004, "--rtde-port", help="UR controller RTDE port."),
-    firmware: str | None = typer.Option(
-        None, "--firmware", help="UR software, e.g. 3.15 or 5.12: overrides what it reports."
-    ),
-    env: str = typer.Option(
-        "ur5-sim", "--env", help="ur5-sim, fetchreach, fetchreach-dense or gym:<id> (sim)."
-    ),
-    clock: str = typer.Option(
-        "realtime", "--clock", help="realtime (paced to dt) or fast (as fast as possible)."
-    ),
-    run: str = typer.Option(DEFAULT_RUN, "--run", help="Run id: the key prefix ppor/<run>/v1."),
-    actor_id: str | None = typer.Option(
-        None, "--actor-id", help="Id of this actor (default <robot>-<pid>); unique per run."
-    ),
-    listen: list[str] = typer.Option(
-        [], "--listen", help="Zenoh endpoint to listen on (makes this a peer hub); repeatable."
-    ),
-    connect: list[str] = typer.Option(
-        [], "--connect", help="Zenoh endpoint to connect to (default tcp/127.0.0.1:7447)."
-    ),
-    zenoh_config: str | None = typer.Option(
-        None, "--zenoh-config", help="Zenoh config file (routers, TLS, auth)."
-    ),
-    lockstep_batch: int | None = typer.Option(
-        None, "--lockstep-batch", min=1, help="After every N steps wait for the learner."
-    ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the env and of action sampling."),
-    max_steps: int | None = typer.Option(
-        None, "--max-steps", min=1, help="Stop cleanly after this many transitions."
-    ),
-    run_dir: Path | None = typer.Option(
-        None, "--run-dir", help="Write actor-<id>.log and .json (final stats) here."
-    ),
-    chunk_max: int = typer.Option(256, "--chunk-max", min=1, help="Most rows per chunk."),
-    resend: float = typer.Option(1.0, "--resend", min=0.01, help="Resend unacked chunks after s."),
-    flush: float = typer.Option(5.0, "--flush", min=0.0, help="At stop, wait s for acks."),
-    rt_priority: int = typer.Option(
-        10,
-        "--rt-priority",
-        min=0,
-        max=99,
-        help="SCHED_FIFO priority of the paced loop (needs CAP_SYS_NICE); 0: off.",
-    ),  # fmt: skip
-    audit: bool = typer.Option(
-        False, "--audit", help="Record every chunk made and acked in RUN_DIR/audit (chaos)."
-    ),
-) -> None:
+def with_actor_flags(fn: Callable[[ActorOptions], None]) -> Callable[..., None]:
+    """A typer command taking every flag of `ActorOptions`, which calls ``fn(options)``."""
+    hints = typing.get_type_hints(ActorOptions)
+    params = []
+    for f in dataclasses.fields(ActorOptions):
+        spec: Flag | None = f.metadata.get("flag")
+        if spec is None:
+            continue
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[misc]
+        name = spec.name or "--" + f.name.replace("_", "-")
+        option = typer.Option(default, name, help=spec.help, min=spec.min, max=spec.max)
+        params.append(
+            inspect.Parameter(
+                f.name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=hints[f.name]
+            )  # fmt: skip
+        )
+
+    @functools.wraps(fn)
+    def command(**given: Any) -> None:
+        fn(ActorOptions(**{k: list(v) if isinstance(v, tuple) else v for k, v in given.items()}))
+
+    command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    command.__annotations__ = {p.name: p.annotation for p in params}
+    return command
+
+
+def actor(opts: ActorOptions) -> None:
     """Run the real-time actor: act with the newest weights, stream rollouts to the replay
     server, publish cycle-time stats; Ctrl-C or a stop command stops the arm cleanly."""
-    from ppor.actor.loop_side.process import ActorOptions, run_actor
+    from ppor.actor.loop_side.process import run_actor
 
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    opts = ActorOptions(
-        robot=robot,
-        env=env,
-        clock=clock,
-        host=host,
-        port=port,
-        dashboard_port=dashboard_port,
-        state=state,
-        rtde_port=rtde_port,
-        firmware=firmware,
-        run=run,
-        actor_id=actor_id,
-        listen=list(listen),
-        connect=list(connect),
-        zenoh_config=zenoh_config,
-        lockstep_batch=lockstep_batch,
-        seed=seed,
-        max_steps=max_steps,
-        run_dir=run_dir,
-        chunk_max=chunk_max,
-        resend_s=resend,
-        flush_s=flush,
-        rt_priority=rt_priority,
-        audit=audit,
-    )
-    if audit and run_dir is None:
+    if opts.audit and opts.run_dir is None:
         raise PporError("--audit writes into --run-dir: give one")
-    check_link_flags(state, firmware)
+    check_link_flags(opts.state, opts.firmware)
     code = run_actor(opts)
     if code:
         raise typer.Exit(code)
@@ -125,4 +80,6 @@ def check_link_flags(state: str, firmware: str | None) -> None:
 
 def register(app: typer.Typer) -> None:
     """Add ``ppor actor`` to ``app``."""
-    app.command(help="Run the real-time actor process (sim or a real UR5).")(actor)
+    app.command(name="actor", help="Run the real-time actor process (sim or a real UR5).")(
+        with_actor_flags(actor)
+    )

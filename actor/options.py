@@ -1,47 +1,89 @@
-"""What `ppor actor` takes, as one picklable dataclass: the actor and its bus process share it."""
+"""What `ppor actor` takes, declared once: one picklable dataclass, whose fields are its flags.
+
+Each field of `ActorOptions` is a setting of the actor, with its default; a field made with
+`flag` is also a flag of ``ppor actor`` (``actor.commands`` builds the typer options from
+these fields: name, type, default, help, bounds), and the others are settings only code
+changes (tests, benchmarks). The loop's process and its bus process both get the same
+instance. Where a default is not a plain constant, the help says where it comes from.
+"""
 
 from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from ppor.protocol.run_folder import DEFAULT_RUN
 
 RING_ROWS = 16_384  # rows between the loop and its bus: 11 min at 25 Hz before the loop holds
+RT_PRIORITY = 10  # SCHED_FIFO priority of the paced loop: under the UR link's tick (+1)
+
+
+@dataclass(frozen=True)
+class Flag:
+    """How one field of `ActorOptions` appears on the command line."""
+
+    help: str
+    name: str | None = None  # default: --field-with-dashes
+    min: float | None = None
+    max: float | None = None
+
+
+def flag(default: Any, help: str, name: str | None = None, **bounds: float) -> Any:
+    """A field of `ActorOptions` that is also a flag of ``ppor actor``."""
+    meta = {"flag": Flag(help, name, bounds.get("min"), bounds.get("max"))}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
 
 
 @dataclass
 class ActorOptions:
-    """Everything `ppor actor` takes (see `actor.commands` for the flags)."""
+    """Everything the actor takes; the fields made with `flag` are its flags."""
 
-    robot: str = "sim"
-    env: str = "ur5-sim"
-    clock: str = "realtime"
-    host: str | None = None
-    port: int = 30003
-    dashboard_port: int = 29999
-    state: str = "realtime"  # the UR link's state source: realtime (30003), rtde (30004), auto
-    rtde_port: int = 30004
-    firmware: str | None = None  # the controller's software, overriding what it reports
-    run: str = DEFAULT_RUN
-    actor_id: str | None = None  # default: "<robot>-<pid>"
-    listen: list[str] = field(default_factory=list)
-    connect: list[str] = field(default_factory=list)
-    zenoh_config: str | None = None
-    lockstep_batch: int | None = None
-    seed: int = 0
-    max_steps: int | None = None
-    run_dir: Path | None = None
-    chunk_max: int = 256
-    outbox_capacity: int = 4096
-    resend_s: float = 1.0
-    flush_s: float = 5.0
-    stats_s: float = 1.0
-    connect_retry_s: float = 1.0
-    rt_priority: int = 10  # SCHED_FIFO priority of the RT thread when paced; 0: off
+    robot: str = flag("sim", "sim (MuJoCo) or ur5 (a real UR5/emulator).")
+    host: str | None = flag(None, "UR controller address (--robot ur5).")
+    port: int = flag(30003, "UR controller realtime port (--robot ur5).")
+    dashboard_port: int = flag(29999, "UR dashboard port, for unlocking protective stops.")
+    # the UR link's state source: realtime (30003), rtde (30004), auto
+    state: str = flag("realtime", "UR state source: realtime, rtde or auto (RTDE if there).")
+    rtde_port: int = flag(30004, "UR controller RTDE port.")
+    # the controller's software, overriding what it reports
+    firmware: str | None = flag(None, "UR software, e.g. 3.15 or 5.12: overrides what it reports.")
+    env: str = flag("ur5-sim", "ur5-sim, fetchreach, fetchreach-dense or gym:<id> (sim).")
+    clock: str = flag(
+        "realtime",
+        "realtime (paced to the env's dt: 40 ms for ur5-sim and the UR5) or fast (as fast as "
+        "possible).",
+    )
+    run: str = flag(DEFAULT_RUN, "Run id: the key prefix ppor/<run>/v1.")
+    actor_id: str | None = flag(None, "Id of this actor (default: <robot>-<pid>); unique per run.")
+    listen: list[str] = flag([], "Zenoh endpoint to listen on (makes this a peer hub); repeatable.")
+    connect: list[str] = flag(
+        [], "Zenoh endpoint to connect to (default: the hub, tcp/127.0.0.1:7447)."
+    )
+    zenoh_config: str | None = flag(None, "Zenoh config file (routers, TLS, auth).")
+    lockstep_batch: int | None = flag(None, "After every N steps wait for the learner.", min=1)
+    seed: int = flag(0, "Seed of the env and of action sampling.")
+    max_steps: int | None = flag(None, "Stop cleanly after this many transitions.", min=1)
+    run_dir: Path | None = flag(None, "Write actor-<id>.log and .json (final stats) here.")
+    chunk_max: int = flag(256, "Most rows per chunk.", min=1)
+    resend_s: float = flag(1.0, "Resend unacked chunks after s.", "--resend", min=0.01)
+    flush_s: float = flag(5.0, "At stop, wait s for acks.", "--flush", min=0.0)
+    rt_priority: int = flag(
+        RT_PRIORITY,
+        "SCHED_FIFO priority of the paced loop (needs CAP_SYS_NICE); 0: off. The UR link's "
+        "tick thread runs one above it.",
+        min=0,
+        max=99,
+    )
+    audit: bool = flag(False, "Record every chunk made and acked in RUN_DIR/audit (chaos).")
+    # settings without a flag
+    outbox_capacity: int = 4096  # chunks queued or unacked before the ring fills
+    stats_s: float = 1.0  # period of the Stats the bus publishes, and of the stats pump
+    connect_retry_s: float = 1.0  # between two tries to reach the hub
     ring_rows: int = RING_ROWS
-    audit: bool = False  # record made and acked chunks in run_dir/audit (bench chaos)
 
     def resolved_id(self) -> str:
         return self.actor_id or f"{self.robot}-{os.getpid()}"

@@ -48,6 +48,7 @@ from ppor.protocol.messages import Encoder, RolloutChunk
 from ppor.ur5.sim.arm import TICK
 from ppor.ur5.sim.controller_safety import ControllerSafety
 from ppor.ur5.sim.monitor import MonitoredArm, SafetyMonitor
+from ppor.ur5.sim.reacher import DT
 from ppor.ur5.sim.setups import UR5_DEFAULT
 
 __all__ = [
@@ -60,7 +61,7 @@ BOX_LIMIT_M = 0.01
 SPEED_LIMIT = 1.0
 SPEED_ROUNDING = 1e-9  # a joint cruising at exactly speed_max reads 1 + rounding
 RESET_SPEED_SCALE = UR5_DEFAULT.speed_max / UR5_DEFAULT.reset_speed_limit
-GAP_LIMIT_S = {"sim": 0.04 + TICK / 2, "link": 0.016}
+GAP_LIMIT_S = {"sim": DT + TICK / 2, "link": 0.016}
 _COUNTERS = ("clipped_actions", "refused_actions", "safety_overrides")
 
 
@@ -90,7 +91,7 @@ def bad_policy_loop(env: Any, policy: BadPolicy, sink: EncodingSink, seed: int) 
     obs_dim, act_dim = policy.obs_dim, policy.act_dim
     writer = ChunkWriter(sink, "safety", 256, obs_dim, act_dim, 0)
     return ActorLoop(env, EnvPaced(None), slot, writer, actor_id="safety",
-                     config=LoopConfig(dt=0.04, seed=seed))  # fmt: skip
+                     config=LoopConfig(dt=DT, seed=seed))  # fmt: skip
 
 
 def _env_steps(loop: ActorLoop) -> int:

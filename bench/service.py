@@ -6,7 +6,8 @@ within a cycle, and the actor never idles because of learning. Each overrun of t
 attributed to the host or to us by a stall probe on the other core (``bench.stalls``), and
 to the loop's core alone by a second probe on that core, above the loop's priority; the
 actor's core holds only the actor (``--isolate``, as ``ppor run`` places one realtime
-actor). Each own overrun comes with where its period went (``actor.loop.OVERRUN_PHASES``).
+actor). Each own overrun comes with where its period went
+(``actor.loop_side.telemetry.OVERRUN_PHASES``).
 ``--load`` adds a real ``ppor train`` run on the other core.
 """
 
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import typer
 
-from ppor.actor.options import ActorOptions
+from ppor.actor.options import RT_PRIORITY
 from ppor.bench.common import other_cpu, report, training_load
 from ppor.bench.stalls import (
     CORE_PROBE_THRESHOLD_S,
@@ -42,7 +43,7 @@ from ppor.protocol.transport import free_port
 
 def command(
     cycles: int = typer.Option(5000, min=10, help="actor control cycles to measure"),
-    clock: str = typer.Option("realtime", help="realtime (dt = 40 ms) or fast"),
+    clock: str = typer.Option("realtime", help="realtime (the UR5 reacher's dt, 40 ms) or fast"),
     variant: str = typer.Option("replay", help="learner variant: ppo, replay or sac"),
     load: bool = typer.Option(False, help="also run a real `ppor train` on the other core"),
     floor_s: float = typer.Option(10.0, min=0.0, help="first run the stall probe alone this long"),
@@ -62,6 +63,7 @@ def command(
     """Start replay server, learner and actor (ur5-sim) and measure the actor's real time."""
     from ppor.learner.commands import build_train_config
     from ppor.service.run import Service, ServicePlan, last_error_line
+    from ppor.ur5.sim.reacher import DT  # the actor's period on ur5-sim in realtime
 
     variant, _, cfg = build_train_config("ur5-sim", variant, None, None)
     folder = out or Path(tempfile.mkdtemp(prefix="ppor-bench-service-"))
@@ -96,7 +98,7 @@ def command(
             if mine is not None and not isolate:  # soon, before it starts many threads
                 with contextlib.suppress(OSError):
                     os.sched_setaffinity(actor.pid, {mine})
-            limit = cycles * 0.04 * 3 + 600 if clock == "realtime" else 1800
+            limit = cycles * DT * 3 + 600 if clock == "realtime" else 1800
             while actor.poll() is None and time.monotonic() - t0 < limit:
                 time.sleep(0.5)
                 died = {r: c for r, c in svc.exited().items() if r != "actor"}
@@ -136,7 +138,6 @@ def command(
     a = latest.get("actor", {})
     lrn = latest.get("learner", {})
     rep = latest.get("replay", {})
-    dt = 0.04
     lat_p99 = float(a.get("weights_latency_p99_ms", float("nan")))
     payload = {
         "bench": "service",
@@ -158,7 +159,7 @@ def command(
         **{f"machine_{k}": v for k, v in floor.items()},
         "weights_latency_p50_ms": a.get("weights_latency_p50_ms"),
         "weights_latency_p99_ms": lat_p99,
-        "weights_latency_p99_cycles": lat_p99 / (1e3 * dt),
+        "weights_latency_p99_cycles": lat_p99 / (1e3 * DT),
         # the loop's own cost of the shared-memory path: a weights swap (copy of the newest
         # version into a pooled Agent) and a cycle's row write into the ring
         "weights_swap_copy_mean_ms": a.get("weights_copy_mean_ms"),
@@ -215,16 +216,13 @@ def actor_record(folder: Path, actor_id: str) -> dict:
     return doc
 
 
-RT_PRIORITY = ActorOptions.rt_priority  # the actor's loop, as the service starts it
-
-
 def own_phases(
     events: list[tuple[int, int]],
     phases: list[dict],
     probe: StallProbe,
     core_probe: StallProbe | None = None,
 ) -> list[dict]:
-    """Where each own overrun's period went (`actor.loop.OVERRUN_PHASES`), in ms: the phase
+    """Where each own overrun's period went (`loop_side.telemetry.OVERRUN_PHASES`), in ms: the phase
     that took the extra milliseconds is where to look."""
     if len(phases) != len(events) or refusal(probe, core_probe) is not None:
         return []  # an actor from before the phases were logged, or no attribution

@@ -57,6 +57,7 @@ from ppor.clock import (
 )
 from ppor.errors import PporError
 from ppor.protocol import keys
+from ppor.ur5.sim.reacher import DT as REACHER_DT
 
 __all__ = ["ActorOptions", "ActorProcess", "build_env", "run_actor"]
 
@@ -65,7 +66,7 @@ log = logging.getLogger("ppor.actor")
 
 ROBOTS = ("sim", "ur5")
 CLOCKS = ("realtime", "fast")
-UR5_DT = 0.04
+UR5_DT = REACHER_DT  # the UR5 reacher's period, simulated or on the real arm's link
 
 
 def build_env(opts: ActorOptions) -> tuple[Any, Pacer, float]:
