@@ -84,10 +84,14 @@ def bench_ur5_link(
     state: str = typer.Option(
         "realtime", "--state", help="Where states come from: realtime (30003), rtde or auto."
     ),
+    fault_repeats: int = typer.Option(
+        10, "--fault-repeats", min=1, help="Injections of each recoverable fault kind."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print exactly one JSON line."),
 ) -> None:
     """Run the communicator against a local emulator: command-stream gaps (each over 16 ms
-    attributed to us, the host or the emulator) and stop latency."""
+    attributed to us, the host or the emulator) and the stop per fault kind, end to end.
+    Exits 1 when a fault goes unanswered or the worst end-to-end stop exceeds 8 ms."""
     from ppor.bench.stalls import probe_floor
     from ppor.bench.ur5_link import render, run_ur5_link_bench
 
@@ -101,9 +105,12 @@ def bench_ur5_link(
         rt_priority=rt_priority,
         train_load=load,
         state=state,
+        fault_repeats=fault_repeats,
     )
     result.update({f"machine_{k}": v for k, v in floor.items()})
     render(result, as_json)
+    if not result["stop_response_within_target"]:
+        raise typer.Exit(1)
 
 
 def bench_safety(

@@ -1,10 +1,13 @@
 """``ppor bench ur5-link``: the communicator against a local emulator, over real TCP.
 
 Measures what the issue's targets name: the gaps between commands as the emulator receives
-them (p99, max, and how many exceed 16 ms, i.e. a missed tick) over N ticks, and the time
-from a fault being detected to ``stopj`` leaving the socket, for a protective stop, a stale
-stream, a malformed packet and an e-stop. By default the emulator runs in its own process,
-as a controller would, so the two do not share a GIL, at SCHED_FIFO where the host allows.
+them (p99, max, and how many exceed 16 ms, i.e. a missed tick) over N ticks, and the stop
+per fault kind: from the fault on the wire to the ``stopj`` the emulator receives
+(detection included), with the link's own part (its detection -> ``stopj`` sent) beside
+it, as p50/p99/max over repeated injections of a protective stop, a stale stream and a
+malformed packet, and one e-stop (fatal, so last). By default the emulator runs in its own
+process, as a controller would, so the two do not share a GIL, at SCHED_FIFO where the
+host allows.
 
 ``comm`` picks the communicator: ``process`` (its own process, what ``ppor actor`` runs) or
 ``thread`` (a thread of this process, as before). ``gil_load`` adds what shares the actor's
@@ -28,6 +31,8 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
+
 from ppor.bench.common import other_cpu, report, training_load
 from ppor.bench.stalls import StallProbe, probe_summary
 from ppor.clock import REALTIME_SWITCH_INTERVAL_S
@@ -39,6 +44,9 @@ from ppor.ur5.link.dashboard import DashboardClient
 from ppor.ur5.link.versions import format_version, parse_version
 
 FAULTS = (("pstop", "protective stop"), ("stall 0.4", "stale stream"), ("truncate", "malformed"))
+ESTOP = ("estop", "e-stop")
+FAULT_REPEATS = 10  # each recoverable fault kind, for its p99 and max
+STOP_TARGET_MS = 8.0  # one controller tick: the fault's packet to the stopj at the controller
 COMMS = ("process", "thread")
 EMULATOR_PRIORITY = 20  # above the link process (11) and the actor's loop (10)
 
@@ -165,6 +173,55 @@ def _new_fault(comm: Communicator, before: int, timeout: float) -> FaultEvent | 
     return None
 
 
+def _inject(comm: Communicator, control: DashboardClient, command: str) -> float | None:
+    """Inject one fault through the emulator's control channel; the communicator's own
+    detection -> stopj-sent time for it, in seconds (None: no fault reported in 2 s)."""
+    before = len(comm.faults())
+    control.command(f"emulator {command}")
+    fault = _new_fault(comm, before, 2.0)
+    return None if fault is None else fault.stop_latency
+
+
+def _stop_response(control: DashboardClient) -> float | None:
+    """The emulator's view of the fault just injected: its packet (or bytes, or last packet
+    before a stall) on the wire -> the stopj it received, in seconds."""
+    time.sleep(0.05)  # the emulator's reader logs the stopj a moment after the link sends it
+    return json.loads(control.command("emulator stop-response"))["stop_response_s"]
+
+
+def _quantiles(values: list[float | None]) -> dict[str, Any]:
+    got = sorted(1000.0 * v for v in values if v is not None)
+    if not got:
+        return {"n": 0, "missed": len(values), "p50": None, "p99": None, "max": None}
+    return {
+        "n": len(got),
+        "missed": len(values) - len(got),
+        "p50": round(float(np.percentile(got, 50)), 3),
+        "p99": round(float(np.percentile(got, 99)), 3),
+        "max": round(got[-1], 3),
+    }
+
+
+def stop_summary(
+    wire: dict[str, list[float | None]], own: dict[str, list[float | None]]
+) -> dict[str, Any]:
+    """Per fault kind, p50/p99/max of the end-to-end stop (fault on the wire -> stopj at the
+    emulator; the stale stream's past its limit) and of the link's own part (its detection
+    -> stopj sent), in ms, and the verdict against STOP_TARGET_MS: every fault answered, the
+    worst end-to-end within the target."""
+    response = {name: _quantiles(v) for name, v in wire.items()}
+    maxima = [q["max"] for q in response.values()]
+    missed = sum(q["missed"] for q in response.values())
+    worst = None if missed or any(m is None for m in maxima) else max(maxima)
+    return {
+        "stop_response_ms": response,
+        "stop_response_max_ms": worst,
+        "stop_response_target_ms": STOP_TARGET_MS,
+        "stop_response_within_target": worst is not None and worst <= STOP_TARGET_MS,
+        "stop_latency_ms": {name: _quantiles(v) for name, v in own.items()},
+    }
+
+
 def _late_packet_overlaps(start: float, length: float, stream: dict[str, Any]) -> bool:
     """Whether a late state packet (a packet gap over 1.5 stream periods) overlaps this
     interval (s)."""
@@ -220,11 +277,15 @@ def run_ur5_link_bench(
     rt_priority: int = LINK_PRIORITY,
     train_load: bool = False,
     state: str = "realtime",
+    fault_repeats: int = FAULT_REPEATS,
 ) -> dict[str, Any]:
     """Run the measurement and return its figures (times in ms); ``train_load`` runs a real
-    ``ppor train`` on the other core meanwhile."""
+    ``ppor train`` on the other core meanwhile; each recoverable fault kind is injected
+    ``fault_repeats`` times, the fatal e-stop once."""
     if ticks < 10:
         raise PporError("--ticks must be at least 10")
+    if fault_repeats < 1:
+        raise PporError("--fault-repeats must be at least 1")
     if comm not in COMMS:
         raise PporError(f"unknown --comm {comm!r} (choose from {', '.join(COMMS)})")
     started = time.monotonic()
@@ -252,7 +313,7 @@ def run_ur5_link_bench(
             link = _communicator(comm, config, rt_priority)
             try:
                 with load:
-                    result = _measure(link, dash_port, ticks, state)
+                    result = _measure(link, dash_port, ticks, state, fault_repeats)
             finally:
                 link.close()
     finally:
@@ -280,7 +341,11 @@ def run_ur5_link_bench(
 
 
 def _measure(
-    comm: Communicator, dash_port: int, ticks: int, state: str = "realtime"
+    comm: Communicator,
+    dash_port: int,
+    ticks: int,
+    state: str = "realtime",
+    fault_repeats: int = FAULT_REPEATS,
 ) -> dict[str, Any]:
     """Stream ``ticks`` ticks with a new action every 40 ms, then inject the faults (garbage
     for the malformed one under RTDE, which the emulator does not truncate)."""
@@ -301,33 +366,28 @@ def _measure(
         measured = (seq - seq0) // per_tick
         stream: dict[str, Any] = json.loads(control.command("emulator stats"))
         run_faults = comm.pop_faults()
-        latency: dict[str, float | None] = {}
-        controller: dict[str, float | None] = {}
-        for command, name in FAULTS:
-            if command == "truncate" and state != "realtime":
-                command = "garbage"
-            comm.recover(5.0)
-            comm.speedj(_wave(0.5))
-            time.sleep(0.1)
-            before = len(comm.faults())
-            control.command(f"emulator {command}")
-            fault = _new_fault(comm, before, 2.0)
-            latency[name] = _ms(fault.stop_latency) if fault else None
-            if command == "pstop":
-                reply = json.loads(control.command("emulator stop-response"))
-                controller[name] = _ms(reply["stop_response_s"])
-            time.sleep(0.5)
-        comm.recover(5.0)
-        before = len(comm.faults())
-        control.command("emulator estop")
-        fault = _new_fault(comm, before, 2.0)
-        latency["e-stop"] = _ms(fault.stop_latency) if fault else None
-        reply = json.loads(control.command("emulator stop-response"))
-        controller["e-stop"] = _ms(reply["stop_response_s"])
+        own: dict[str, list[float | None]] = {name: [] for _, name in (*FAULTS, ESTOP)}
+        wire: dict[str, list[float | None]] = {name: [] for _, name in (*FAULTS, ESTOP)}
+        for _ in range(fault_repeats):
+            for command, name in FAULTS:
+                if command == "truncate" and state != "realtime":
+                    command = "garbage"
+                comm.recover(5.0)
+                comm.speedj(_wave(0.5))
+                time.sleep(0.1)
+                own[name].append(_inject(comm, control, command))
+                wire[name].append(_stop_response(control))
+                time.sleep(0.5)
+        comm.recover(5.0)  # an e-stop is fatal to the link: once, last
+        own[ESTOP[1]].append(_inject(comm, control, ESTOP[0]))
+        wire[ESTOP[1]].append(_stop_response(control))
     finally:
         control.close()
     gaps = stream["gaps"]
-    values = [v for v in latency.values() if v is not None]
+    # the stale stream's response runs from its last packet: take its limit off, so every
+    # kind is held against the same target, the time the link adds after it could know
+    past = comm.stale_after()
+    wire["stale stream"] = [None if v is None else v - past for v in wire["stale stream"]]
     return {
         "ticks": measured,
         "commands": gaps["n"] + 1,
@@ -343,9 +403,9 @@ def _measure(
         "response_max_ms": round(stream["response_ms"]["max"], 3),
         "faults_during_run": [f"{f.kind.value}: {f.message}" for f in run_faults],
         "emulator_late_ticks": stream["late_ticks"],
-        "stop_latency_ms": latency,
-        "stop_latency_max_ms": max(values) if len(values) == len(latency) else None,
-        "controller_stop_response_ms": controller,
+        "fault_repeats": fault_repeats,
+        "stale_limit_ms": _ms(past),
+        **stop_summary(wire, own),
         "_stream": stream,
     }
 
@@ -382,10 +442,19 @@ def render(result: dict[str, Any], as_json: bool) -> None:
         ("packet sent -> command received p99 / max", _pair(result, "response")),
         ("faults during the run", str(len(result["faults_during_run"]))),
     ]
-    for name, value in result["stop_latency_ms"].items():
-        rows.append((f"fault detected -> stopj sent: {name}", _fmt_ms(value)))
-    for name, value in result["controller_stop_response_ms"].items():
-        rows.append((f"fault packet -> stopj received: {name}", _fmt_ms(value)))
+    verdict = "within" if result["stop_response_within_target"] else "NOT within"
+    rows.append(
+        (
+            "fault on the wire -> stopj at the emulator, worst",
+            f"{_fmt_ms(result['stop_response_max_ms'])} ({verdict} "
+            f"{result['stop_response_target_ms']:.0f} ms; stale stream past its "
+            f"{result['stale_limit_ms']:.0f} ms limit)",
+        )
+    )
+    for name, q in result["stop_response_ms"].items():
+        rows.append((f"  {name}: n, p50 / p99 / max", _quantile_row(q)))
+    for name, q in result["stop_latency_ms"].items():
+        rows.append((f"link's own part (detected -> stopj sent): {name}", _quantile_row(q)))
     rows.append(("wall", f"{result['wall_s']} s"))
     report("ppor bench ur5-link", rows, result, as_json)
 
@@ -402,6 +471,13 @@ def _gap_row(result: dict[str, Any]) -> str:
 
 def _pair(result: dict[str, Any], key: str) -> str:
     return f"{result[key + '_p99_ms']:.2f} / {result[key + '_max_ms']:.2f} ms"
+
+
+def _quantile_row(q: dict[str, Any]) -> str:
+    missed = f", {q['missed']} unanswered" if q["missed"] else ""
+    if not q["n"]:
+        return f"0{missed}"
+    return f"{q['n']}{missed}, {q['p50']:.3f} / {q['p99']:.3f} / {q['max']:.3f} ms"
 
 
 def _fmt_ms(value: float | None) -> str:

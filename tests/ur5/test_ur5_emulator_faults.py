@@ -243,3 +243,30 @@ def test_control_channel_injects_faults() -> None:
             assert '"gaps"' in client.command("emulator stats")
         finally:
             client.close()
+
+
+@pytest.mark.parametrize("kind", ["pstop", "stall", "truncate", "garbage"])
+def test_the_emulator_times_each_fault_from_where_a_client_could_first_see_it(kind: str) -> None:
+    # bench ur5-link's end-to-end stop runs from this moment; here only its order is checked
+    with link(**FAST) as (emu, comm):
+        keep_moving(comm, 0.1)
+        since = time.monotonic()
+        emu.inject(kind, 0.4 if kind == "stall" else None)
+        assert wait_for(lambda: bool(comm.faults()), 0.5)
+        assert emu.wait_command("stopj", since, 2.0) is not None
+        wire = emu.fault_on_wire(since, kind)
+        assert wire is not None
+        sent = [t for _, t, _ in emu.packets_sent()]
+        if kind == "stall":  # the stream's last packet before the silence
+            assert wire <= since and not [t for t in sent if wire < t <= since]
+        else:
+            assert wire >= since and wire in sent
+        if kind == "truncate":  # the packet after the short one: it is what shows it short
+            (bad,) = [t for t in emu._malformed_sent if t >= since]
+            assert wire == min(t for t in sent if t > bad)
+        response = emu.stop_response(since, kind)
+        stop = emu.wait_command("stopj", max(wire, since), 0.0)
+        assert response is not None and stop is not None and response == stop.t - wire
+        if kind == "stall":  # no stop before the link could know: its limit has passed
+            assert response >= comm.stale_after()
+    assert emu.fault_on_wire(since, "drop") is None

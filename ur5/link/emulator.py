@@ -177,7 +177,10 @@ class UR5Emulator:
         self._commands_cv = threading.Condition()
         self._packet_seq = 0
         self._packet_log: deque[tuple[int, float, int]] = deque(maxlen=self.config.history)
-        self._outbox: deque[tuple[float, bytes, int]] = deque()
+        # (due time, bytes, safety mode, whether the bytes carry an injected malformation)
+        self._outbox: deque[tuple[float, bytes, int, bool]] = deque()
+        # When each injected malformation (truncated packet, garbage) went on the wire.
+        self._malformed_sent: deque[float] = deque(maxlen=64)
         # Fault-injection state, read by the tick thread.
         self._latency = 0.0
         self._streaming = True
@@ -349,14 +352,35 @@ class UR5Emulator:
         10 minutes of packets on a loaded host)."""
         return list(self._packet_log)
 
-    def stop_response(self, since: float) -> float | None:
-        """Seconds from the first packet after ``since`` in a stop-worthy safety mode to the
-        first stopj received after it (the controller-side view of the stop latency)."""
-        sent = [t for _, t, mode in self.packets_sent() if t >= since and mode not in (1, 2)]
-        if not sent:
+    def fault_on_wire(self, since: float, kind: str) -> float | None:
+        """When the fault injected at ``since`` (of ``kind``, a FAULT_KINDS name) first
+        showed on the wire: the first packet in a stop-worthy safety mode (pstop, estop); the
+        garbage's send; for a truncated packet the next packet's send, whose bytes are the
+        first a client can find wrong (a short packet on a stream is only a pause until
+        then); or, for a stall, the last packet before it, the stream's last sign of life (a
+        client can only notice the silence after its own stale limit)."""
+        if kind in ("pstop", "estop"):
+            sent = [t for _, t, mode in self.packets_sent() if t >= since and mode not in (1, 2)]
+            return sent[0] if sent else None
+        if kind == "stall":
+            before = [t for _, t, _ in self.packets_sent() if t <= since]
+            return before[-1] if before else None
+        if kind not in ("truncate", "garbage"):
             return None
-        stop = next((c for c in self.commands(sent[0]) if c.kind == "stopj"), None)
-        return None if stop is None else stop.t - sent[0]
+        bad = next((t for t in list(self._malformed_sent) if t >= since), None)
+        if kind == "garbage" or bad is None:
+            return bad
+        # a short packet shows only when the next one's bytes arrive
+        return next((t for _, t, _ in self.packets_sent() if t > bad), None)
+
+    def stop_response(self, since: float, kind: str) -> float | None:
+        """Seconds from the fault on the wire (``fault_on_wire``) to the first stopj received
+        after it: the controller-side view of the stop latency, detection included."""
+        sent = self.fault_on_wire(since, kind)
+        if sent is None:
+            return None
+        stop = next((c for c in self.commands(max(sent, since)) if c.kind == "stopj"), None)
+        return None if stop is None else stop.t - sent
 
     def clear_commands(self) -> None:
         with self._commands_cv:
@@ -452,9 +476,10 @@ class UR5Emulator:
             return "emulator: expected one of " + ", ".join(controls)
         if words[0] == "stats":
             return json.dumps(self.stats())
-        if words[0] == "stop-response":
-            since = self.events[-1][0] if self.events else 0.0
-            return json.dumps({"stop_response_s": self.stop_response(since)})
+        if words[0] == "stop-response":  # of the last fault injected
+            since, what = self.events[-1] if self.events else (0.0, "none")
+            kind = what.split()[0]
+            return json.dumps({"kind": kind, "stop_response_s": self.stop_response(since, kind)})
         if words[0] == "safety":  # the monitor's figures since the last call, by phase
             with self._arm_lock:
                 return json.dumps(self.monitor.take())
@@ -675,6 +700,7 @@ class UR5Emulator:
                 return
             self.resume_streaming()
         prefix = b""
+        malformed = False
         if self._inject_garbage is not None:
             garbage = bytearray(self._rng.integers(0, 256, self._inject_garbage, dtype=np.uint8))
             while layout_for_size(int.from_bytes(garbage[:4], "big", signed=True)) is not None:
@@ -683,19 +709,26 @@ class UR5Emulator:
             prefix = bytes(garbage)
             packet = prefix + packet
             self._inject_garbage = None
+            malformed = True
         if self._inject_truncate is not None:  # the realtime stream only
             packet = packet[: self._inject_truncate]
             self._inject_truncate = None
+            malformed = True
         if rtde is not None and self.rtde is not None:
+            if prefix:  # the RTDE client reads the garbage here, not on the realtime stream
+                self._malformed_sent.append(time.monotonic())
             self.rtde.publish(rtde, prefix)
-        self._outbox.append((now + self._latency, packet, safety_mode))
+        self._outbox.append((now + self._latency, packet, safety_mode, malformed and rtde is None))
         while self._outbox and self._outbox[0][0] <= now:
-            _, data, mode = self._outbox.popleft()
+            _, data, mode, marked = self._outbox.popleft()
             with self._clients_lock:
                 clients = list(self._clients)
             # Logged before sending: a fast client may react before sendall returns.
             self._packet_seq += 1
-            self._packet_log.append((self._packet_seq, time.monotonic(), mode))
+            sent_at = time.monotonic()
+            self._packet_log.append((self._packet_seq, sent_at, mode))
+            if marked:
+                self._malformed_sent.append(sent_at)
             for client in clients:
                 if not client.alive:
                     continue
