@@ -22,14 +22,18 @@ from ppor.protocol.messages import Weights
 ARCH_KEYS = (
     "family", "hidden", "state_std", "log_std_min", "action_low", "action_high", "vf_hidden",
 )  # fmt: skip
-FAMILIES = ("ppo", "sac")
+# The architectures' names on the wire, defined here once: the actor, which knows no learner
+# family, builds its policy by them (``policy.weights.build_policy``).
+PPO = "ppo"
+SAC = "sac"
+FAMILIES = (PPO, SAC)
 
 
 @dataclass(frozen=True)
 class Architecture:
     """What an acting policy must be built as (equal architectures: the same parameters)."""
 
-    family: str = "ppo"
+    family: str = PPO
     hidden: tuple[int, ...] = (64, 64)
     state_std: bool = False
     log_std_min: float | None = None
@@ -61,16 +65,16 @@ def _float_list(text: object, key: str, version: int) -> tuple[float, ...]:
 def architecture_of(w: Weights) -> Architecture:
     """The architecture a Weights message names (ValueError, with the reason, if malformed)."""
     meta, v = w.meta, w.version
-    family = meta.get("family") or "ppo"
+    family = meta.get("family") or PPO
     if family not in FAMILIES:
         raise ValueError(f"weights v{v}: unknown family {family!r} (known: {FAMILIES})")
     hidden = _widths(str(meta.get("hidden") or "64,64"), "hidden", v)
-    if family == "sac":
+    if family == SAC:
         low = _float_list(meta.get("action_low") or "", "action_low", v)
         high = _float_list(meta.get("action_high") or "", "action_high", v)
         if len(low) != len(high) or not all(a < b for a, b in zip(low, high, strict=True)):
             raise ValueError(f"weights v{v}: action bounds {low} .. {high} are not a box")
-        return Architecture("sac", hidden, action_low=low, action_high=high)
+        return Architecture(SAC, hidden, action_low=low, action_high=high)
     floor = meta.get("log_std_min")
     if floor is not None and (type(floor) not in (int, float) or not math.isfinite(floor)):
         raise ValueError(f"weights v{v}: bad log_std_min {floor!r}")
@@ -78,5 +82,5 @@ def architecture_of(w: Weights) -> Architecture:
     vf = meta.get("vf_hidden")
     vf_hidden = None if vf is None else _widths(str(vf), "vf_hidden", v)
     return Architecture(
-        "ppo", hidden, state_std, None if floor is None else float(floor), vf_hidden=vf_hidden
+        PPO, hidden, state_std, None if floor is None else float(floor), vf_hidden=vf_hidden
     )

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ppor.policy.architecture import Architecture, architecture_of
+from ppor.policy.architecture import SAC, Architecture, architecture_of
 from ppor.policy.networks import Agent
 from ppor.policy.sac_networks import SACActingPolicy, SACAgent
 from ppor.protocol.messages import Weights
@@ -63,7 +63,7 @@ def sac_to_weights(
         for name, t in agent.actor.named_parameters()
     }
     arch: dict[str, int | float | str | bool] = {
-        "family": "sac",
+        "family": SAC,
         "hidden": ",".join(map(str, agent.hidden)),
         "action_low": _floats(low),
         "action_high": _floats(high),
@@ -82,7 +82,7 @@ def sac_to_weights(
 
 def build_policy(arch: Architecture, obs_dim: int, act_dim: int) -> ActingPolicy:
     """A fresh policy of ``arch`` (ValueError when it cannot fit ``act_dim``)."""
-    if arch.family == "sac":
+    if arch.family == SAC:
         if not (len(arch.action_low) == len(arch.action_high) == act_dim):
             raise ValueError(
                 f"sac weights: action bounds of {len(arch.action_low)} and "

@@ -88,21 +88,16 @@ def replay(
     from ppor.protocol.chunk_log import check_log_writable
     from ppor.protocol.node import open_transport
     from ppor.replay.server import ReplayServer, ReplayServerConfig
+    from ppor.replaymath.stores import BatchStoreConfig, FifoStoreConfig, StoreConfig
 
     variant, _, cfg = build_train_config(
         env, variant, preset, dict(knobs or {}, batch_size=batch_size, buffer_size=buffer_size)
     )
     if variant == "sac":
-        server_cfg = ReplayServerConfig(
-            batch_size=cfg.batch_size, fsync=fsync, family="sac", fifo_capacity=cfg.buffer_size
-        )
+        store: StoreConfig = FifoStoreConfig(cfg.buffer_size)
     else:
-        server_cfg = ReplayServerConfig(
-            batch_size=cfg.batch_size,
-            buffer_size=cfg.buffer_size,
-            recompute=cfg.recompute,
-            fsync=fsync,
-        )
+        store = BatchStoreConfig(cfg.batch_size, cfg.buffer_size, cfg.recompute)
+    server_cfg = ReplayServerConfig(store, fsync=fsync)
     claim_run_folder(run_dir, run)
     _setup_logging(run_dir, "replay")
     check_log_writable(run_dir / "replay" / "chunks.log")  # before the network: fail fast

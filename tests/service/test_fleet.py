@@ -24,6 +24,7 @@ from ppor.protocol.messages import BatchRequest, Encoder, OnPolicyBatch, Receive
 from ppor.protocol.transport import ZenohTransport, free_port, loopback_endpoint
 from ppor.replay.server import ReplayServer, ReplayServerConfig
 from ppor.replaymath.recompute import RecomputeConfig, recompute_to_meta
+from ppor.replaymath.stores import BatchStoreConfig
 from ppor.replaymath.wire import batch_from_message
 from ppor.service.run import Service, child_commands
 from ppor.service.status import DEAD, LIVE, attach
@@ -175,9 +176,8 @@ def test_a_lagging_actors_rows_are_weighted_by_their_own_rho(tmp_path) -> None:
     agents = {1: distinct_agent(1, -0.4), 5: distinct_agent(5, 0.1), 6: distinct_agent(6, -0.1)}
     svc = Service(p, batch, start=False)
     server_t = ZenohTransport.open(connect=[p.endpoint], mode="client")
-    server = ReplayServer(
-        server_t, p.run, p.out, ReplayServerConfig(batch_size=batch, buffer_size=1000, fsync=False)
-    )
+    store = BatchStoreConfig(batch_size=batch, buffer_size=1000)
+    server = ReplayServer(server_t, p.run, p.out, ReplayServerConfig(store, fsync=False))
     enc = Encoder(p.run, "learner/test")
     latest = [b""]
     served = svc.hub.queryable(keys.weights_latest(p.run), lambda _q: latest[0])
@@ -200,7 +200,7 @@ def test_a_lagging_actors_rows_are_weighted_by_their_own_rho(tmp_path) -> None:
         learner_publishes(6)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
-            snap = server.snapshot
+            snap = server.store.snapshot
             if snap is not None and snap.version == 6 and len(snap.flat) == 2 * steps:
                 break
             time.sleep(0.05)

@@ -31,6 +31,7 @@ from ppor.protocol.transport import InMemoryHub
 from ppor.replay.assembly import BatchAssembler
 from ppor.replay.server import ReplayServer, ReplayServerConfig
 from ppor.replaymath.recompute import RecomputeConfig, recompute, recompute_to_meta
+from ppor.replaymath.stores import BatchStoreConfig
 from ppor.replaymath.wire import derive_seg_end
 
 RUN = "t"
@@ -75,9 +76,9 @@ def wait_for(cond, timeout=10.0):
         time.sleep(0.01)
 
 
-def make_server(hub, tmp_path, **kw):
-    cfg = ReplayServerConfig(batch_size=200, buffer_size=400, fsync=True, **kw)
-    return ReplayServer(hub.transport(), RUN, tmp_path, cfg)
+def make_server(hub, tmp_path, store=None):
+    store = store or BatchStoreConfig(batch_size=200, buffer_size=400)
+    return ReplayServer(hub.transport(), RUN, tmp_path, ReplayServerConfig(store, fsync=True))
 
 
 def test_acks_dedup_batches_and_restart_restores_exactly(tmp_path, chunks) -> None:
@@ -96,13 +97,13 @@ def test_acks_dedup_batches_and_restart_restores_exactly(tmp_path, chunks) -> No
     st = server._stats()[1]
     assert st["chunks_accepted"] == 9 and st["chunks_duplicate"] == 1
     assert st["batches"] == 2 and st["size"] == 400 and st["pending_rows"] == 50
-    flat_before = server.buffer.flat()
+    flat_before = server.store.buffer.flat()
     server.close()
 
     # "kill" and restart: the log restores the same buffer and batches, bit for bit
     server2 = make_server(hub, tmp_path)
     assert server2.counters["restored_chunks"] == 9
-    flat_after = server2.buffer.flat()
+    flat_after = server2.store.buffer.flat()
     for f in ("obs", "actions", "rewards", "logp_mu", "seg_end"):
         np.testing.assert_array_equal(getattr(flat_before, f), getattr(flat_after, f))
     # the resent duplicate is still recognised after the restart
@@ -150,11 +151,11 @@ def test_sampling_waits_for_recompute_of_the_asked_version(tmp_path, chunks) -> 
     assert reply.error is not None and "empty" in reply.error
     agent = Agent(8, 2)
     t.publish(keys.weights(RUN), enc.encode(agent_to_weights(agent, 2)))
-    wait_for(lambda: server.snapshot is not None)
+    wait_for(lambda: server.store.snapshot is not None)
     reply = rx.receive(t.get(keys.sample(RUN), enc.encode(req))).msg
     assert reply.error is not None and "stale" in reply.error
     t.publish(keys.weights(RUN), enc.encode(agent_to_weights(agent, 3)))
-    wait_for(lambda: server.snapshot is not None and server.snapshot.version == 3)
+    wait_for(lambda: server.store.snapshot is not None and server.store.snapshot.version == 3)
     reply = rx.receive(t.get(keys.sample(RUN), enc.encode(req))).msg
     assert reply.error is None and reply.obs.shape == (64, 8) and reply.buffer_version == 3
     # the same seed draws the same rows
@@ -177,11 +178,11 @@ def test_server_recomputes_with_the_learners_settings_and_reward_scale(tmp_path,
     rc = RecomputeConfig(lam=0.9, lambda_decay=False, policy_rho_clip=1.1, traj_horizon=3)
     meta = dict(recompute=recompute_to_meta(rc), reward_scale=0.05)
     t.publish(keys.weights(RUN), enc.encode(agent_to_weights(agent, 1, **meta)))
-    wait_for(lambda: server.snapshot is not None and server.snapshot.version == 1)
-    flat, ages = server.buffer.flat(), server.buffer.ages()
+    wait_for(lambda: server.store.snapshot is not None and server.store.snapshot.version == 1)
+    flat, ages = server.store.buffer.flat(), server.store.buffer.ages()
     want = recompute(flat, ages, *evaluate_buffer(agent, flat), rc, 0.05)
-    np.testing.assert_allclose(server.snapshot.result.vtrace_targets, want.vtrace_targets)
-    np.testing.assert_allclose(server.snapshot.result.returns, want.returns)
+    np.testing.assert_allclose(server.store.snapshot.result.vtrace_targets, want.vtrace_targets)
+    np.testing.assert_allclose(server.store.snapshot.result.returns, want.returns)
     # settings that cannot be right are refused and counted, and the snapshot stays
     bad = dict(recompute='{"gamma": 3}', reward_scale=0.05)
     t.publish(keys.weights(RUN), enc.encode(agent_to_weights(agent, 2, **bad)))
@@ -189,7 +190,7 @@ def test_server_recomputes_with_the_learners_settings_and_reward_scale(tmp_path,
     wait_for(lambda: server.counters["weights_refused"] == 1)
     t.publish(keys.weights(RUN), enc.encode(agent_to_weights(agent, 3, reward_scale=-1.0)))
     wait_for(lambda: server.counters["weights_refused"] == 2)
-    assert server.snapshot.version == 1
+    assert server.store.snapshot.version == 1
     server.close()
     hub.close()
 

@@ -27,6 +27,7 @@ from ppor.protocol.messages import (
     Weights,
 )
 from ppor.protocol.transport import InMemoryHub
+from ppor.replaymath.stores import FifoStoreConfig
 
 RUN = "t"
 LOW, HIGH = (-1.0, -1.0), (1.0, 1.0)  # ur5-sim's action box
@@ -52,7 +53,7 @@ def publish(t, chunks: list[RolloutChunk]) -> None:
 
 def test_fifo_serves_uniform_draws_of_stored_rows_and_survives_a_restart(tmp_path, chunks):
     hub = InMemoryHub()
-    server = make_server(hub, tmp_path, family="sac", fifo_capacity=400)
+    server = make_server(hub, tmp_path, FifoStoreConfig(400))
     t = hub.transport()
     empty = ask(t, 8)
     assert empty.error is not None and "empty" in empty.error and empty.added == 0
@@ -60,7 +61,7 @@ def test_fifo_serves_uniform_draws_of_stored_rows_and_survives_a_restart(tmp_pat
     wait_for(lambda: server.counters["chunks_accepted"] == 10)
     count = ask(t, 0)
     assert (count.stored, count.added, len(count)) == (400, 500, 0)  # FIFO capacity 400
-    assert count.episodes == server.episodes.total and count.error is None
+    assert count.episodes == server.store.episodes.total and count.error is None
     r = ask(t, 256)
     assert len(r) == 256 and r.error is None
     # every drawn row is a row the actors sent, with its own next obs, action and reward,
@@ -77,15 +78,17 @@ def test_fifo_serves_uniform_draws_of_stored_rows_and_survives_a_restart(tmp_pat
         assert r.reward[i] == rew and r.terminated[i] == term
     assert len({r.obs[i].tobytes() for i in range(len(r))}) > 100  # uniform, not one row
     # no batches and no recompute in SAC mode
-    assert server.assembler.next_batch_id == 0 and server.snapshot is None
-    before = {f: getattr(server.fifo, f)[: server.fifo.size].copy() for f in ("obs", "actions")}
+    version, st = server._stats()
+    assert version == -1 and st["batches"] == 0 and st["buffer_version"] == -1
+    fifo = server.store.fifo
+    before = {f: getattr(fifo, f)[: fifo.size].copy() for f in ("obs", "actions")}
     server.close()
 
-    again = make_server(hub, tmp_path, family="sac", fifo_capacity=400)
+    again = make_server(hub, tmp_path, FifoStoreConfig(400))
     assert again.counters["restored_chunks"] == 10
-    assert (again.fifo.size, again.fifo.added, again.fifo.pos) == (400, 500, 100)
+    assert (again.store.fifo.size, again.store.fifo.added, again.store.fifo.pos) == (400, 500, 100)
     for f, arr in before.items():
-        np.testing.assert_array_equal(getattr(again.fifo, f)[:400], arr)
+        np.testing.assert_array_equal(getattr(again.store.fifo, f)[:400], arr)
     # the same seed draws the same rows from the restored FIFO
     np.testing.assert_array_equal(ask(t, 64, seed=7).obs, ask(t, 64, seed=7).obs)
     again.close()
@@ -94,7 +97,7 @@ def test_fifo_serves_uniform_draws_of_stored_rows_and_survives_a_restart(tmp_pat
 
 def test_fifo_refuses_chunks_of_other_sizes_and_a_ppo_server_refuses_sac_requests(tmp_path, chunks):
     hub = InMemoryHub()
-    server = make_server(hub, tmp_path / "sac", family="sac", fifo_capacity=1000)
+    server = make_server(hub, tmp_path / "sac", FifoStoreConfig(1000))
     t = hub.transport()
     acks: list[RolloutAck] = []
     rx = Receiver(RolloutAck, run=RUN)
@@ -155,7 +158,7 @@ def assert_same(a, b, where: str = "") -> None:
 
 def test_sac_learner_keeps_the_ratio_publishes_actor_weights_and_resumes_exactly(tmp_path, chunks):
     hub = InMemoryHub()
-    server = make_server(hub, tmp_path, family="sac", fifo_capacity=10_000)
+    server = make_server(hub, tmp_path, FifoStoreConfig(10_000))
     t = hub.transport()
     weights: list[Weights] = []
     wrx = Receiver(Weights, run=RUN)
@@ -208,7 +211,7 @@ def test_sac_learner_keeps_the_ratio_publishes_actor_weights_and_resumes_exactly
 
 def test_sac_learner_waits_for_transitions_without_updating(tmp_path, chunks):
     hub = InMemoryHub()
-    server = make_server(hub, tmp_path, family="sac", fifo_capacity=1000)
+    server = make_server(hub, tmp_path, FifoStoreConfig(1000))
     learner = SACLearnerProcess(hub.transport(), RUN, small_spec(tmp_path, total=400))
     publish(hub.transport(), chunks[:2])  # 100 transitions: not beyond learning_starts
     wait_for(lambda: server.counters["chunks_accepted"] == 2)
