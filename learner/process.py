@@ -9,8 +9,8 @@ Every iteration ends with a checkpoint, so a killed learner resumes where it sto
 from __future__ import annotations
 
 import logging
-import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,20 +27,20 @@ from ppor.learner.checkpoint import (
 )
 from ppor.learner.ppo import Minibatch, PPOUpdater
 from ppor.learner.presets import PPOConfig
-from ppor.learner.progress import SERVICE_FIELDS, ProgressLog
+from ppor.learner.progress import SERVICE_FIELDS
 from ppor.learner.variants import iterate, minibatch_from_rows
 from ppor.policy.networks import Agent
 from ppor.policy.weights import agent_to_weights
 from ppor.protocol import keys
 from ppor.protocol.messages import (
     BatchRequest,
+    Message,
     OnPolicyBatch,
     Receiver,
     SampleReply,
     SampleRequest,
     new_request_id,
 )
-from ppor.protocol.node import Node
 from ppor.protocol.transport import Transport
 from ppor.replaymath.episodes import EpisodeReturns
 from ppor.replaymath.recompute import recompute_to_meta
@@ -48,6 +48,8 @@ from ppor.replaymath.resampling import WeightStats
 from ppor.replaymath.wire import batch_from_message
 
 log = logging.getLogger("ppor.learner")
+
+Query = Callable[[str, Message, float], bytes | None]  # key, request, timeout -> reply
 
 
 class RemoteReplaySource:
@@ -60,21 +62,21 @@ class RemoteReplaySource:
 
     def __init__(
         self,
-        transport: Transport,
-        node: Node,
+        query: Query,
+        run: str,
         agent: Agent,
         cfg: PPOConfig,
         rng: np.random.Generator,
-        stop: threading.Event,
+        stopping: Callable[[], bool],
     ) -> None:
-        self.t = transport
-        self.node = node
+        self.query = query
+        self.run = run
         self.agent = agent
         self.cfg = cfg
         self.rng = rng
-        self.stop = stop
+        self.stopping = stopping
         self.version = -1
-        self.rx = Receiver(SampleReply, run=node.run, name="sample reply")
+        self.rx = Receiver(SampleReply, run=run, name="sample reply")
         self._cache: dict[str, list[Minibatch]] = {"value": [], "policy": []}
         self._stats: dict[str, WeightStats] = {}
         self.wait_s = 0.0
@@ -88,7 +90,7 @@ class RemoteReplaySource:
     def _fetch(self, kind: str, size: int) -> None:
         per = self.cfg.minibatches_per_off_epoch
         t0 = time.monotonic()
-        while not self.stop.is_set():
+        while not self.stopping():
             req = SampleRequest(
                 request_id=new_request_id(),
                 kind=kind,
@@ -96,7 +98,7 @@ class RemoteReplaySource:
                 weights_version=self.version,
                 seed=int(self.rng.integers(2**31)),
             )
-            raw = self.t.get(keys.sample(self.node.run), self.node.encoder.encode(req), 5.0)
+            raw = self.query(keys.sample(self.run), req, 5.0)
             got = None if raw is None else self.rx.receive(raw)
             if got is not None and got.msg.error is None:
                 break
@@ -161,8 +163,6 @@ class LearnerProcess(LearnerBus):
         resume: bool = False,
         process_id: str = "learner",
     ) -> None:
-        self.t = transport
-        self.run = run
         self.spec = spec
         self.cfg = spec.cfg.validate()
         torch.manual_seed(spec.seed)
@@ -177,18 +177,14 @@ class LearnerProcess(LearnerBus):
         self.state = "starting"
         self.last_stats: dict[str, float] = {}
         self.updates = 0
-        self._t0 = time.monotonic()
-        self.wall_offset = 0.0  # wall time of earlier sessions of this run
         self.episodes = EpisodeReturns()
-        self._stop = threading.Event()
-        resumed = self.open_run_folder(Path(spec.run_dir), spec.to_dict(run), resume)
-        run_dir = Path(spec.run_dir)
-        self.progress = ProgressLog(run_dir, append=resumed, extra_fields=SERVICE_FIELDS)
-        self.open_bus(transport, run, process_id)
-        self.source = RemoteReplaySource(
-            transport, self.node, self.agent, self.cfg, self.rng, self._stop
-        )
         self.batch_rx = Receiver(OnPolicyBatch, run=run, name="batch")
+        self.source = RemoteReplaySource(
+            self.query, run, self.agent, self.cfg, self.rng, self.stopping
+        )
+        super().__init__(
+            transport, run, spec.run_dir, spec.to_dict(run), resume, process_id, SERVICE_FIELDS
+        )
         self.publish_weights(stage="final")
 
     # -- weights and checkpoints --------------------------------------------------------------
@@ -204,9 +200,7 @@ class LearnerProcess(LearnerBus):
             reward_scale=self.updater.reward_scale,
             recompute=recompute_to_meta(self.cfg.recompute),
         )
-        payload = self.node.encoder.encode(w)
-        self._weights_payload = payload
-        self.t.publish(keys.weights(self.run), payload, block=True)
+        self.publish_payload(self.node.encoder.encode(w))
 
     def _resume(self) -> None:
         st = load_checkpoint(self.ckpt)
@@ -246,7 +240,7 @@ class LearnerProcess(LearnerBus):
     # -- loop ---------------------------------------------------------------------------------
     def next_batch(self, timeout: float = 0.5) -> OnPolicyBatch | None:
         req = BatchRequest(after=self.last_batch)
-        raw = self.t.get(keys.batch_query(self.run), self.node.encoder.encode(req), timeout)
+        raw = self.query(keys.batch_query(self.run), req, timeout)
         got = None if raw is None else self.batch_rx.receive(raw)
         return None if got is None else got.msg
 
@@ -360,12 +354,9 @@ class LearnerProcess(LearnerBus):
             "state": self.state,
             "weights_version": self.version,
             "updates_per_s": self.updates / elapsed,
-            "sample_wait_s": self.source.wait_s if hasattr(self, "source") else 0.0,
+            "sample_wait_s": self.source.wait_s,
             **{k: v for k, v in self.last_stats.items() if isinstance(v, (int, float))},
-            **self.refusals(
-                batch=getattr(self, "batch_rx", None),
-                sample=getattr(getattr(self, "source", None), "rx", None),
-            ),
+            **self.refusals(batch=self.batch_rx, sample=self.source.rx),
         }
         return self.version, values
 

@@ -22,7 +22,6 @@ the squashed space with the same Box its weights carry (``ActionScale``).
 from __future__ import annotations
 
 import logging
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,7 +38,6 @@ from ppor.learner.checkpoint import (
     refuse_config_change,
     save_checkpoint,
 )
-from ppor.learner.progress import ProgressLog
 from ppor.learner.sac.presets import SACConfig
 from ppor.learner.sac.trainer import SAC_FIELDS
 from ppor.learner.sac.updater import SACUpdater
@@ -102,8 +100,6 @@ class SACLearnerProcess(LearnerBus):
         resume: bool = False,
         process_id: str = "learner",
     ) -> None:
-        self.t = transport
-        self.run = run
         self.spec = spec
         self.cfg = spec.cfg.validate()
         if spec.publish_every < 1:
@@ -122,15 +118,11 @@ class SACLearnerProcess(LearnerBus):
         self.state = "starting"
         self.wait_s = 0.0
         self.last_stats: dict[str, float] = {}
-        self._t0 = time.monotonic()
-        self.wall_offset = 0.0
-        self._stop = threading.Event()
-        resumed = self.open_run_folder(Path(spec.run_dir), spec.to_dict(run), resume)
-        run_dir = Path(spec.run_dir)
-        self._resumed = resumed
-        self.progress = ProgressLog(run_dir, append=resumed, extra_fields=SERVICE_SAC_FIELDS)
         self.rx = Receiver(TransitionReply, run=run, name="transition reply")
-        self.open_bus(transport, run, process_id)
+        super().__init__(
+            transport, run, spec.run_dir, spec.to_dict(run), resume, process_id, SERVICE_SAC_FIELDS
+        )
+        self._renumber = self.resumed  # the first weights after a resume skip versions
         self.publish_weights()
 
     # -- weights and checkpoints --------------------------------------------------------------
@@ -143,9 +135,7 @@ class SACLearnerProcess(LearnerBus):
             iteration=self.iteration,
             updates=self.updater.updates,
         )
-        payload = self.node.encoder.encode(w)
-        self._weights_payload = payload
-        self.t.publish(keys.weights(self.run), payload, block=True)
+        self.publish_payload(self.node.encoder.encode(w))
 
     def _resume(self) -> None:
         st = load_checkpoint(self.ckpt, require=("agent", "updater"))
@@ -183,7 +173,7 @@ class SACLearnerProcess(LearnerBus):
         """One round trip: ``rows`` uniform draws (0: only the counts), or None (no answer)."""
         seed = int(self.rng.integers(2**31)) if rows else None
         req = TransitionRequest(request_id=new_request_id(), batch_size=rows, seed=seed)
-        raw = self.t.get(keys.transitions(self.run), self.node.encoder.encode(req), timeout)
+        raw = self.query(keys.transitions(self.run), req, timeout)
         got = None if raw is None else self.rx.receive(raw)
         if got is None:
             return None
@@ -223,7 +213,7 @@ class SACLearnerProcess(LearnerBus):
             self.state = "waiting for transitions"
             self._maybe_log()
             return False
-        if self._resumed:
+        if self._renumber:
             self._skip_versions(due)
         # up to the next multiple of publish_every: the weights go out every K steps
         n = min(n, self.spec.publish_every - self.updater.updates % self.spec.publish_every)
@@ -245,7 +235,7 @@ class SACLearnerProcess(LearnerBus):
         """After a resume: the killed learner may have published versions past the
         checkpoint's, one per ``publish_every`` steps at most, and never more steps than were
         due; number on from above all of them, so actors take the resumed weights at once."""
-        self._resumed = False
+        self._renumber = False
         behind = max(0, due - self.updater.updates)
         self.version += behind // self.spec.publish_every + 1
         self.publish_weights()
@@ -328,6 +318,6 @@ class SACLearnerProcess(LearnerBus):
                 for k, v in self.last_stats.items()
                 if k in ("alpha", "q_mean", "value_loss", "policy_loss", "entropy")
             },
-            **self.refusals(transitions=getattr(self, "rx", None)),
+            **self.refusals(transitions=self.rx),
         }
         return self.version, values
