@@ -18,7 +18,7 @@ import typer
 from ppor.bench.common import report
 from ppor.errors import PporError
 from ppor.learner.checkpoint import buffer_from_state, load_checkpoint
-from ppor.learner.trainer import RunSpec
+from ppor.learner.families import run_spec_from_dict
 from ppor.policy.evaluation import evaluate_buffer
 from ppor.replaymath.buffer import ReplayBuffer
 from ppor.replaymath.recompute import recompute
@@ -32,7 +32,7 @@ def command(
 ) -> None:
     """ESS of the value (trajectory-ratio) and policy (ρ) samplers for several horizons."""
     st = load_checkpoint(run / "checkpoint.pt")
-    spec = RunSpec.from_dict(json.loads((run / "config.json").read_text()))
+    spec = run_spec_from_dict(json.loads((run / "config.json").read_text()))
     if not st["buffer"]:
         raise PporError(f"{run} has an empty replay buffer (a ppo run?)")
     buf = ReplayBuffer(spec.config.buffer_size)

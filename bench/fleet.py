@@ -78,7 +78,7 @@ def command(
     sizes = parse_actors(actors)
     if clock not in ("fast", "realtime"):
         raise PporError(f"--clock is fast or realtime, not {clock!r}")
-    from ppor.learner.commands import build_config
+    from ppor.learner.ppo_family import build_config
 
     # the learner's own checks, here: a bad --batch-size is one line, not a failed service
     build_config("ur5-sim", variant, None, {"batch_size": batch_size})

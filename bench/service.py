@@ -61,7 +61,8 @@ def command(
     json_out: bool = typer.Option(False, "--json", help="one JSON line"),
 ) -> None:
     """Start replay server, learner and actor (ur5-sim) and measure the actor's real time."""
-    from ppor.learner.commands import build_train_config
+    from ppor.learner.families import build_train_config
+    from ppor.learner.sac.presets import SACConfig
     from ppor.service.run import Service, ServicePlan, last_error_line
     from ppor.ur5.sim.reacher import DT  # the actor's period on ur5-sim in realtime
 
@@ -178,7 +179,7 @@ def command(
         "exit_codes": codes,
         "folder": str(folder),
     }
-    if variant == "sac":
+    if isinstance(cfg, SACConfig):
         # SAC's figures: the ratio sustained against the stored transitions (target
         # gradient_steps / train_freq), and the updates behind one version of weights
         payload.update(

@@ -103,10 +103,11 @@ def load_run(folder: Path) -> LoadedRun:
 def build_agent(run: LoadedRun, obs_dim: int, act_dim: int, action_space: Any = None) -> Any:
     """The run's Agent with its saved weights (observation normaliser included); for a SAC
     run, its actor scaled to ``action_space`` (the env's Box)."""
-    from ppor.learner.trainer import config_from_dict
+    from ppor.learner.families import family_of_saved
 
+    family = family_of_saved(run.config)
     try:
-        cfg = config_from_dict(run.config)
+        cfg = family.config_from_dict(run.config)
     except PporError:
         raise
     except Exception as exc:  # a config written by another version
@@ -121,11 +122,7 @@ def build_agent(run: LoadedRun, obs_dim: int, act_dim: int, action_space: Any = 
             f"(obs {obs_dim}, act {act_dim}): {first}"
         ) from None
     agent.eval()
-    if cfg.variant == "sac":
-        from ppor.policy.sac_networks import ActionScale, ScaledActor
-
-        return ScaledActor(agent, ActionScale(action_space.low, action_space.high))
-    return agent
+    return family.acting_policy(agent, action_space)
 
 
 # -- videos -----------------------------------------------------------------------------------

@@ -9,69 +9,10 @@ from pathlib import Path
 import typer
 
 from ppor.errors import PporError
+from ppor.learner.families import PRESET_NAMES, build_train_config, family_of, make_trainer
 from ppor.learner.knobs import flag_of, with_train_knobs
-from ppor.learner.presets import PRESETS
-from ppor.learner.sac.presets import SAC_PRESETS
 
-PRESET_HELP = "hyper-parameter preset: " + ", ".join([*PRESETS, *SAC_PRESETS])
-
-
-def build_config(env: str, variant: str, preset: str | None, knobs: dict | None = None):
-    """Preset (explicit, or the paper's for this env and variant) plus the given knobs."""
-    from ppor.learner.knobs import split_overrides
-    from ppor.learner.presets import VARIANTS, default_preset, get_preset
-
-    if variant not in VARIANTS:
-        raise PporError(f"unknown variant {variant!r} (choose from {', '.join(VARIANTS)})")
-    name = preset or default_preset(env, variant)
-    cfg = get_preset(name)
-    if preset is None or variant != cfg.variant:
-        cfg = dataclasses.replace(cfg, variant=variant)
-    if variant == "ppo":
-        cfg = dataclasses.replace(cfg, off_epochs=0)
-    over, rc_over = split_overrides(knobs or {})
-    rc = dataclasses.replace(cfg.recompute, **rc_over)
-    return name, dataclasses.replace(cfg, recompute=rc, **over).validate()
-
-
-def build_sac_config(env: str, preset: str | None, knobs: dict | None = None):
-    """SAC's preset (explicit, or the env family's) plus the given knobs."""
-    from ppor.learner.knobs import sac_overrides
-    from ppor.learner.sac.presets import default_sac_preset, get_sac_preset
-
-    name = preset or default_sac_preset(env)
-    cfg = get_sac_preset(name)
-    return name, dataclasses.replace(cfg, **sac_overrides(knobs or {})).validate()
-
-
-def build_train_config(env: str, variant: str | None, preset: str | None, knobs: dict | None):
-    """(variant, preset name, config) of ``ppor train``: a SAC preset implies variant sac,
-    and a preset of the other family than ``--variant`` is refused."""
-    from ppor.learner.presets import VARIANTS
-
-    is_sac_preset = preset in SAC_PRESETS
-    if variant is not None and variant not in (*VARIANTS, "sac"):
-        raise PporError(f"unknown variant {variant!r} (choose from {', '.join(VARIANTS)}, sac)")
-    if variant is None:
-        variant = "sac" if is_sac_preset else "replay"
-    if variant == "sac":
-        if preset is not None and not is_sac_preset:
-            raise PporError(f"preset {preset!r} is not a SAC preset ({', '.join(SAC_PRESETS)})")
-        return (variant, *build_sac_config(env, preset, knobs))
-    if is_sac_preset:
-        raise PporError(f"preset {preset!r} is for variant sac, not {variant!r}")
-    return (variant, *build_config(env, variant, preset, knobs))
-
-
-def make_trainer(spec, resume: bool = False):  # -> Trainer
-    """The trainer of the spec's learner family (SAC, or PPO and PPO with Replay)."""
-    from ppor.learner.trainer import Trainer
-
-    if spec.config.variant == "sac":
-        from ppor.learner.sac.trainer import SACTrainer
-
-        return SACTrainer(spec, resume=resume)
-    return Trainer(spec, resume=resume)
+PRESET_HELP = "hyper-parameter preset: " + ", ".join(PRESET_NAMES)
 
 
 @with_train_knobs
@@ -113,7 +54,7 @@ def run_training(
 ) -> tuple[Path, list[dict]]:
     """What ``ppor train`` does (and ``ppor.train`` from Python): the run folder and its
     progress rows. ``knobs``: the learner flags by name (``lr``, ``off_minibatches``, ...)."""
-    from ppor.learner.trainer import RunSpec
+    from ppor.learner.serial import RunSpec
 
     if resume:
         if out is None:
@@ -136,25 +77,22 @@ def resumed_spec(out: Path, given: dict, knobs: dict, steps: int | None):
     A flag given on the command line must agree with what the run was started with: a run
     cannot change its env or hyper-parameters halfway. Only ``--steps`` may extend it.
     """
-    from ppor.learner.knobs import sac_overrides, split_overrides
-    from ppor.learner.trainer import RunSpec
+    from ppor.learner.families import run_spec_from_dict
 
     cfg_path = out / "config.json"
     if not cfg_path.is_file():
         raise PporError(f"nothing to resume in {out}: no config.json")
     try:
-        saved = RunSpec.from_dict(json.loads(cfg_path.read_text()))
+        saved = run_spec_from_dict(json.loads(cfg_path.read_text()))
     except (ValueError, KeyError, TypeError) as exc:
         raise PporError(f"{cfg_path} is not a ppor train config: {exc}") from None
     run_values = dict(env=saved.env, variant=saved.config.variant, seed=saved.seed)
     run_values["preset"] = saved.preset
     refuse_conflicts(out, run_values, {k: v for k, v in given.items() if v is not None})
-    if saved.config.variant == "sac":
-        refuse_conflicts(out, dataclasses.asdict(saved.config), sac_overrides(knobs))
-    else:
-        over, rc_over = split_overrides(knobs)
-        refuse_conflicts(out, dataclasses.asdict(saved.config), over)
-        refuse_conflicts(out, dataclasses.asdict(saved.config.recompute), rc_over)
+    for saved_values, given_values in family_of(saved.config.variant).knob_conflicts(
+        saved.config, knobs
+    ):
+        refuse_conflicts(out, saved_values, given_values)
     total = saved.total_steps if steps is None else steps
     return dataclasses.replace(saved, out=str(out), total_steps=total)
 

@@ -84,38 +84,25 @@ def replay(
 
     It recomputes for the learner, so it takes the learner's recompute flags (``--gamma``,
     ``--lam``, ``--lambda-decay``, ...): give both processes the same ones."""
-    from ppor.learner.commands import build_train_config
+    from ppor.learner.families import build_train_config, family_of
     from ppor.protocol.chunk_log import check_log_writable
     from ppor.protocol.node import open_transport
     from ppor.replay.server import ReplayServer, ReplayServerConfig
-    from ppor.replaymath.stores import BatchStoreConfig, FifoStoreConfig, StoreConfig
 
     variant, _, cfg = build_train_config(
         env, variant, preset, dict(knobs or {}, batch_size=batch_size, buffer_size=buffer_size)
     )
-    if variant == "sac":
-        store: StoreConfig = FifoStoreConfig(cfg.buffer_size)
-    else:
-        store = BatchStoreConfig(cfg.batch_size, cfg.buffer_size, cfg.recompute)
-    server_cfg = ReplayServerConfig(store, fsync=fsync)
+    family = family_of(variant)
+    server_cfg = ReplayServerConfig(family.replay_store(cfg), fsync=fsync)
     claim_run_folder(run_dir, run)
     _setup_logging(run_dir, "replay")
     check_log_writable(run_dir / "replay" / "chunks.log")  # before the network: fail fast
     transport = open_transport(listen, connect, zenoh_config, what="replay server")
     server = ReplayServer(transport, run, run_dir, server_cfg)
     _stop_on_signals(server._stop.set)
-    if variant == "sac":
-        what = "uniform FIFO for sac"
-    else:
-        rc = cfg.recompute
-        what = (
-            f"batches and R; recompute gamma={rc.gamma:g} lam={rc.lam:g} "
-            f"lambda_decay={rc.lambda_decay} traj_horizon={rc.traj_horizon} "
-            f"traj_clip={rc.traj_clip} policy_rho_clip={rc.policy_rho_clip}"
-        )
     logging.getLogger("ppor.replay").info(
         "replay server up (%s): batch %d, capacity %d, log %s",
-        what,
+        family.replay_summary(cfg),
         cfg.batch_size,
         cfg.buffer_size,
         server.log.path,
@@ -151,19 +138,16 @@ def learner(
 ) -> None:
     """The learner: PPO's on-policy and off-policy stages from the replay server, or SAC's
     gradient steps on its uniform draws; weights out."""
+    from ppor.learner.bus import CHECKPOINT, LearnerSetup
     from ppor.learner.checkpoint import load_checkpoint
-    from ppor.learner.commands import build_train_config
-    from ppor.learner.process import LearnerProcess, LearnerSpec
-    from ppor.learner.sac.process import SACLearnerProcess, SACLearnerSpec
+    from ppor.learner.families import build_train_config, family_of
     from ppor.protocol.node import open_transport
 
     variant, preset_name, cfg = build_train_config(env, variant, preset, knobs)
-    if variant == "sac" and max_policy_lag is not None:
-        raise PporError("--max-policy-lag applies to ppo and replay; SAC learns off-policy")
-    if variant != "sac" and publish_every is not None:
-        raise PporError("--publish-every applies to variant sac only")
-    if resume and (run_dir / LearnerProcess.CHECKPOINT).exists():
-        load_checkpoint(run_dir / LearnerProcess.CHECKPOINT)  # a damaged one fails here, at once
+    family = family_of(variant)
+    family.check_options(max_policy_lag=max_policy_lag, publish_every=publish_every, lockstep=False)
+    if resume and (run_dir / CHECKPOINT).exists():
+        load_checkpoint(run_dir / CHECKPOINT)  # a damaged one fails here, at once
     claim_run_folder(run_dir, run)
     _setup_logging(run_dir, "learner")
     import torch
@@ -171,19 +155,11 @@ def learner(
     torch.set_num_threads(1)
     obs_dim, act_dim, low, high = _env_space(env)
     transport = open_transport(listen, connect, zenoh_config, what="learner")
-    proc: LearnerProcess | SACLearnerProcess
-    if variant == "sac":
-        sac_spec = SACLearnerSpec(
-            cfg, obs_dim, act_dim, low, high, steps, seed, run_dir,
-            publish_every=publish_every or 10, env=env, preset=preset_name,
-        )  # fmt: skip
-        proc = SACLearnerProcess(transport, run, sac_spec, resume=resume)
-    else:
-        spec = LearnerSpec(
-            cfg, obs_dim, act_dim, steps, seed, run_dir, max_policy_lag, env=env,
-            preset=preset_name,
-        )  # fmt: skip
-        proc = LearnerProcess(transport, run, spec, resume=resume)
+    setup = LearnerSetup(
+        cfg, obs_dim, act_dim, low, high, steps, seed, run_dir, env=env, preset=preset_name,
+        max_policy_lag=max_policy_lag, publish_every=publish_every,
+    )  # fmt: skip
+    proc = family.learner_process(transport, run, setup, resume)
     _stop_on_signals(proc.stop)
     worker = threading.Thread(target=proc.run_forever, name="learner", daemon=True)
     worker.start()
@@ -229,15 +205,14 @@ def run(
 
     Every learner flag of ``ppor train`` applies (the preset's value stands where one is not
     given); the replay server gets the ones it needs (batches, capacity, recompute)."""
-    from ppor.learner.commands import build_train_config
+    from ppor.learner.families import build_train_config, family_of
     from ppor.service.run import ServicePlan, resolve_loop_core, run_service
 
     if clock not in ("realtime", "fast"):
         raise PporError(f"unknown clock {clock!r} (choose realtime or fast)")
     knobs = knobs or {}
     variant, _, cfg = build_train_config(env, variant, preset, knobs)  # refused here, first
-    if variant == "sac" and lockstep:
-        raise PporError("--lockstep waits for each PPO iteration's weights; SAC has none")
+    family_of(variant).check_options(max_policy_lag=None, publish_every=None, lockstep=lockstep)
     for path in (zenoh_config, hub_config):
         if path is not None and not Path(path).is_file():
             raise PporError(f"zenoh config {path} is not a file")

@@ -1,2 +1,3 @@
-"""SAC on ppor's learner: losses (pure functions), presets, the gradient step and the serial
-trainer. The PPO variants live beside it in ``learner``; this folder is the one place for SAC."""
+"""SAC as a learner family: its family object (``family.py``, registered in
+``learner.families``), losses (pure functions), presets, the gradient step, the serial trainer
+and the learner process. It imports none of PPO's modules, only the learner's shared ones."""

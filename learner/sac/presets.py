@@ -14,10 +14,12 @@ from dataclasses import dataclass
 
 from ppor.errors import PporError
 
+SAC_VARIANT = "sac"  # the family's one variant, as ``--variant`` and config.json name it
+
 
 @dataclass(frozen=True)
 class SACConfig:
-    variant: str = "sac"
+    variant: str = SAC_VARIANT
     lr: float = 3e-4  # SB3 learning_rate, for actor, critics and temperature
     buffer_size: int = 1_000_000  # SB3 buffer_size
     minibatch_size: int = 256  # SB3 batch_size
@@ -55,7 +57,7 @@ class SACConfig:
     def validate(self) -> SACConfig:
         """Refuse settings that cannot run, with the reason."""
         checks = [
-            (self.variant == "sac", f"SAC config with variant {self.variant!r}"),
+            (self.variant == SAC_VARIANT, f"SAC config with variant {self.variant!r}"),
             (self.lr > 0, "learning rate must be > 0"),
             (self.buffer_size >= 1, "buffer must hold at least one transition"),
             (self.minibatch_size >= 1, "minibatch must be >= 1"),

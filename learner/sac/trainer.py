@@ -17,15 +17,17 @@ from typing import Any
 import numpy as np
 
 from ppor.envs.collector import Collector
+from ppor.learner.sac.presets import SACConfig
 from ppor.learner.sac.updater import SACLearner
-from ppor.learner.trainer import Trainer
+from ppor.learner.serial import SerialTrainer
 from ppor.policy.sac_networks import ActionScale, ScaledActor
 
 SAC_FIELDS = ["alpha", "alpha_loss", "q_mean", "updates", "replay_size"]
 
 
-class SACTrainer(Trainer):
+class SACTrainer(SerialTrainer):
     EXTRA_FIELDS = SAC_FIELDS
+    cfg: SACConfig
 
     def _build(self, obs_dim: int, act_dim: int) -> None:
         space = self.env.action_space

@@ -23,7 +23,8 @@ from ppor.experiments.evaluate import evaluate
 from ppor.experiments.plots import plot_curves
 from ppor.learner.checkpoint import load_checkpoint, save_checkpoint
 from ppor.learner.presets import get_preset
-from ppor.learner.trainer import RunSpec, Trainer
+from ppor.learner.serial import RunSpec
+from ppor.learner.trainer import PPOTrainer
 
 ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "osmesa")}
 FRAME_MS = 40  # both envs step at dt = 0.04 s, so every GIF frame lasts 40 ms
@@ -93,7 +94,7 @@ def fetch_run(tmp_path_factory) -> Path:
     cfg = dataclasses.replace(
         get_preset("fetch-ppo10"), batch_size=100, minibatch_size=50, on_epochs=1
     )
-    Trainer(RunSpec("fetchreach-dense", 200, 0, str(out), cfg, "fetch-ppo10")).run()
+    PPOTrainer(RunSpec("fetchreach-dense", 200, 0, str(out), cfg, "fetch-ppo10")).run()
     return out
 
 

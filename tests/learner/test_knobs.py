@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from ppor.errors import PporError
-from ppor.learner.commands import build_config
 from ppor.learner.knobs import KNOBS, split_overrides
 from ppor.learner.ppo import Minibatch, PPOUpdater, StatAccumulator
+from ppor.learner.ppo_family import build_config
 from ppor.learner.presets import PPOConfig, get_preset
 from ppor.learner.return_normalizer import ReturnNormalizer
 from ppor.learner.variants import on_policy_stage

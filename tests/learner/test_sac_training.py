@@ -15,7 +15,7 @@ import torch
 
 from ppor.learner.sac.presets import get_sac_preset
 from ppor.learner.sac.trainer import SACTrainer
-from ppor.learner.trainer import RunSpec, greedy_policy_return, random_policy_return
+from ppor.learner.serial import RunSpec, greedy_policy_return, random_policy_return
 
 PENDULUM = "gym:Pendulum-v1"  # 200-step episodes, truncated; actions in [-2, 2]
 

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from ppor.learner.presets import get_preset
-from ppor.learner.trainer import RunSpec, Trainer, greedy_policy_return, random_policy_return
+from ppor.learner.serial import RunSpec, greedy_policy_return, random_policy_return
+from ppor.learner.trainer import PPOTrainer
 
 
 def read_csv(path):
@@ -22,7 +23,7 @@ def read_csv(path):
 def test_ppo_return_rises_above_random(tmp_path) -> None:
     cfg = get_preset("fetch-ppo10")
     spec = RunSpec("fetchreach-dense", 16000, 0, str(tmp_path / "run"), cfg, "fetch-ppo10")
-    trainer = Trainer(spec)
+    trainer = PPOTrainer(spec)
     rows = trainer.run()
     assert rows[-1]["steps"] == 16000
     random_ret = random_policy_return("fetchreach-dense", 20, seed=123)
@@ -45,7 +46,7 @@ def test_replay_stage_runs_and_resume_continues(tmp_path) -> None:
     )
     out = tmp_path / "run"
     spec = RunSpec("fetchreach-dense", 2000, 1, str(out), cfg, "fetch-replay")
-    rows = Trainer(spec).run()
+    rows = PPOTrainer(spec).run()
     assert len(rows) == 5
     for r in rows:
         assert 0.0 < r["ess_frac_policy"] <= 1.0 and 0.0 < r["ess_frac_value"] <= 1.0
@@ -63,7 +64,7 @@ def test_replay_stage_runs_and_resume_continues(tmp_path) -> None:
     assert learn[-1] < rows[-1]["wall_s"]
     # the value fit improves as the critic learns the task's scale
     assert rows[-1]["value_loss"] < rows[0]["value_loss"]
-    resumed = Trainer(dataclasses.replace(spec, total_steps=2800), resume=True)
+    resumed = PPOTrainer(dataclasses.replace(spec, total_steps=2800), resume=True)
     assert len(resumed.variant.buffer) == 1200 and resumed.iteration == 5
     more = resumed.run()
     assert [r["iteration"] for r in more] == [6, 7]
@@ -90,11 +91,11 @@ def test_existing_run_is_not_overwritten(tmp_path) -> None:
         get_preset("fetch-ppo10"), batch_size=200, minibatch_size=50, on_epochs=1
     )
     spec = RunSpec("fetchreach-dense", 200, 0, str(tmp_path / "r"), cfg, "fetch-ppo10")
-    Trainer(spec).run()
+    PPOTrainer(spec).run()
     from ppor.errors import PporError
 
     with pytest.raises(PporError, match="already holds a run"):
-        Trainer(spec)
+        PPOTrainer(spec)
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:

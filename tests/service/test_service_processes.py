@@ -14,7 +14,7 @@ from service_support import SMALL, StatsWatch, learner_rows, plan
 
 from ppor.errors import PporError
 from ppor.learner.checkpoint import load_checkpoint
-from ppor.learner.trainer import greedy_policy_return, random_policy_return
+from ppor.learner.serial import greedy_policy_return, random_policy_return
 from ppor.policy.networks import Agent
 from ppor.protocol.chunk_log import ChunkLog
 from ppor.protocol.transport import free_port
