@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from ppor.protocol.messages import Weights
+if TYPE_CHECKING:  # the CLI reads the names at start; the message schemas load when used
+    from ppor.protocol.messages import Weights
 
 ARCH_KEYS = (
     "family", "hidden", "state_std", "log_std_min", "action_low", "action_high", "vf_hidden",
