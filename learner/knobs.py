@@ -122,6 +122,7 @@ KNOBS: tuple[Knob, ...] = (
     Knob("obs_norm", "bool", "running mean/std observation normalisation"),
     Knob("reward_scale", "bool", "divide rewards by the running std of the return"),
     Knob("log_std_min", "float|off", "floor of the policy's log-std, or off", positive=False),
+    Knob("log_std_init", "float", "the policy's log-std at the start (0: σ = 1)", min=-20.0),
     Knob("state_std", "bool", "state-dependent log-std (a network head)"),
     Knob(
         "vf_hidden", "ints", "hidden widths of the value network: 256,256 (default: the policy's)"

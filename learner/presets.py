@@ -53,6 +53,9 @@ class PPOConfig:
     # paper.
     lr_anneal_steps: int | None = None
     log_std_min: float | None = None  # floor of the policy's log-std; None: none
+    # The policy's log-std at the start (0: σ = 1 in the env's action units, baselines').
+    # Not in the paper.
+    log_std_init: float = 0.0
     state_std: bool = False  # log-std from the policy network instead of a free parameter
     bc_ir: bool = False  # scale off-policy updates by the buffer's mean weight (BC-IR)
     # Stop the off-policy stage after an epoch whose mean approx KL(π_k ‖ π_θ) exceeds this
@@ -96,7 +99,13 @@ class PPOConfig:
         from ppor.policy.networks import Agent
 
         return Agent(
-            obs_dim, act_dim, self.hidden, self.state_std, self.log_std_min, self.vf_hidden
+            obs_dim,
+            act_dim,
+            self.hidden,
+            self.state_std,
+            self.log_std_min,
+            self.vf_hidden,
+            log_std_init=self.log_std_init,
         )
 
     def validate(self) -> PPOConfig:

@@ -80,15 +80,23 @@ class GaussianPolicy(nn.Module):
         hidden: Sequence[int] = (64, 64),
         state_std: bool = False,
         log_std_min: float | None = None,
+        log_std_init: float = 0.0,
     ) -> None:
+        """``log_std_init``: the spread the policy starts from (0: σ = 1, baselines'),
+        never below the floor."""
         super().__init__()
         self.act_dim = act_dim
         self.state_std = bool(state_std)
         self.log_std_min = None if log_std_min is None else float(log_std_min)
         out = 2 * act_dim if self.state_std else act_dim
         self.mean_net = mlp([obs_dim, *hidden, out], out_gain=0.01)
-        if not self.state_std:
-            init = 0.0 if self.log_std_min is None else max(0.0, self.log_std_min)
+        init = float(log_std_init)
+        if self.log_std_min is not None:
+            init = max(init, self.log_std_min)
+        if self.state_std:
+            with torch.no_grad():
+                self.mean_net[-1].bias[act_dim:] = init
+        else:
             self.log_std = nn.Parameter(torch.full((act_dim,), init))
 
     def dist(self, obs_n: torch.Tensor, inference: bool = False) -> tuple[torch.Tensor, ...]:
@@ -150,15 +158,17 @@ class Agent(nn.Module):
         state_std: bool = False,
         log_std_min: float | None = None,
         vf_hidden: Sequence[int] | None = None,
+        log_std_init: float = 0.0,
     ) -> None:
-        """``vf_hidden``: the value network's widths, when not the policy's ``hidden``."""
+        """``vf_hidden``: the value network's widths, when not the policy's ``hidden``;
+        ``log_std_init``: the policy's starting log-std."""
         super().__init__()
         self.obs_dim = obs_dim
         self.act_dim = act_dim
         self.hidden = tuple(int(h) for h in hidden)
         self.vf_hidden = self.hidden if vf_hidden is None else tuple(int(h) for h in vf_hidden)
         self.normalizer = ObsNormalizer(obs_dim)
-        self.pi = GaussianPolicy(obs_dim, act_dim, hidden, state_std, log_std_min)
+        self.pi = GaussianPolicy(obs_dim, act_dim, hidden, state_std, log_std_min, log_std_init)
         self.v = ValueNet(obs_dim, self.vf_hidden)
 
     @torch.no_grad()

@@ -31,7 +31,7 @@ NON_DEFAULT = {
     "state_std": True, "bc_ir": True, "off_target_kl": "0.05", "gamma": 0.98, "lam": 0.9,
     "traj_horizon": 3, "traj_clip": "off", "lambda_decay": False, "policy_rho_clip": "2",
     "off_value_minibatches": 5, "lambda_decay_every": 500, "vf_hidden": "256,256",
-    "tv_adapt": "0.03", "lr_anneal_steps": 150000,
+    "tv_adapt": "0.03", "lr_anneal_steps": 150000, "log_std_init": -1.0,
 }  # fmt: skip
 
 
@@ -266,6 +266,18 @@ def test_lr_anneal_steps_sets_the_schedules_length_apart_from_the_runs() -> None
     # past its horizon the schedule holds at 0, and a run longer than it learns no more
     up.observe(_batch(np.random.default_rng(1)), long.schedule_progress(200_000, 300_000))
     assert up.opt.lr == 0.0
+
+
+def test_log_std_init_sets_the_starting_spread_and_the_floor_still_holds() -> None:
+    obs = torch.zeros(5, 3)
+    for state_std in (False, True):
+        cfg = PPOConfig(log_std_init=-1.0, state_std=state_std, log_std_min=-2.3)
+        _, log_std = cfg.build_agent(3, 2).pi.dist(obs)
+        assert torch.allclose(log_std, torch.tensor(-1.0), atol=0.05), state_std
+        floored = dataclasses.replace(cfg, log_std_init=-5.0).build_agent(3, 2)
+        assert float(floored.pi.dist(obs)[1].min()) >= -2.3
+    _, default = PPOConfig().build_agent(3, 2).pi.dist(obs)
+    assert torch.equal(default, torch.zeros(2))
 
 
 def test_policy_rho_cap_bounds_the_largest_draw_probability() -> None:
