@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from ppor.errors import PporError
@@ -13,6 +14,8 @@ from ppor.learner.families import (
     family_of,
 )
 from ppor.policy.architecture import FAMILIES as ARCHITECTURES
+from ppor.policy.architecture import architecture_of
+from ppor.policy.weights import agent_to_weights, sac_to_weights
 from ppor.replaymath.stores import BatchStoreConfig, FifoStoreConfig
 
 
@@ -61,3 +64,12 @@ def test_a_family_refuses_by_flag_the_service_options_it_has_no_use_for() -> Non
         sac.check_options(max_policy_lag=2, publish_every=None, lockstep=False)
     with pytest.raises(PporError, match="--lockstep waits for each PPO iteration's weights"):
         sac.check_options(max_policy_lag=None, publish_every=None, lockstep=True)
+
+
+def test_each_familys_learner_weights_name_its_architecture() -> None:
+    _, _, ppo = build_train_config("ur5-sim", "replay", None, None)
+    w = agent_to_weights(ppo.build_agent(6, 2), 0)
+    assert architecture_of(w).family == family_of("replay").architecture
+    _, _, sac = build_train_config("ur5-sim", "sac", None, None)
+    w = sac_to_weights(sac.build_agent(6, 2), -np.ones(2), np.ones(2), 0)
+    assert architecture_of(w).family == family_of("sac").architecture
