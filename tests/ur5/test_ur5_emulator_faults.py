@@ -257,10 +257,12 @@ def test_the_emulator_times_each_fault_from_where_a_client_could_first_see_it(ki
         wire = emu.fault_on_wire(since, kind)
         assert wire is not None
         sent = [t for _, t, _ in emu.packets_sent()]
-        if kind == "stall":  # the stream's last packet before the silence
-            assert wire <= since and not [t for t in sent if wire < t <= since]
+        stop = emu.wait_command("stopj", since, 0.0)
+        assert wire in sent and stop is not None
+        if kind == "stall":  # the stream's last packet before the silence the stopj answers
+            assert not [t for t in sent if wire < t <= stop.t]
         else:
-            assert wire >= since and wire in sent
+            assert wire >= since
         if kind == "truncate":  # the packet after the short one: it is what shows it short
             (bad,) = [t for t in emu._malformed_sent if t >= since]
             assert wire == min(t for t in sent if t > bad)

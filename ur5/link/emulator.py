@@ -357,13 +357,15 @@ class UR5Emulator:
         showed on the wire: the first packet in a stop-worthy safety mode (pstop, estop); the
         garbage's send; for a truncated packet the next packet's send, whose bytes are the
         first a client can find wrong (a short packet on a stream is only a pause until
-        then); or, for a stall, the last packet before it, the stream's last sign of life (a
-        client can only notice the silence after its own stale limit)."""
+        then); or, for a stall, the last packet before the silence, the stream's last sign of
+        life (a client can only notice the silence after its own stale limit)."""
         if kind in ("pstop", "estop"):
             sent = [t for _, t, mode in self.packets_sent() if t >= since and mode not in (1, 2)]
             return sent[0] if sent else None
-        if kind == "stall":
-            before = [t for _, t, _ in self.packets_sent() if t <= since]
+        if kind == "stall":  # the tick thread may send one more packet after the event
+            stop = next((c for c in self.commands(since) if c.kind == "stopj"), None)
+            end = since if stop is None else stop.t
+            before = [t for _, t, _ in self.packets_sent() if t <= end]
             return before[-1] if before else None
         if kind not in ("truncate", "garbage"):
             return None
