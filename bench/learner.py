@@ -249,6 +249,48 @@ def _sb3_sac(data: dict[str, np.ndarray], seed: int):
     return model
 
 
+def sac_gemms(
+    obs: int, act: int, batch: int, hidden: tuple[int, ...]
+) -> list[tuple[int, int, int]]:
+    """The matrix products (m, k, n) one SAC gradient step cannot do without, whoever
+    computes it: forwards of the actor on obs and next obs, of both target critics, of both
+    critics twice (on the stored actions, then through the policy's), and the backwards
+    that the step's gradients need (critics: weights, and inputs but the first layer's;
+    the policy loss through the critics: inputs only; the actor: weights, and inputs but
+    the first layer's). Biases, activations and Adam are left out: they are the floor's
+    margin, not its substance."""
+    actor = [obs, *hidden, 2 * act]
+    critic = [obs + act, *hidden, 1]
+
+    def forward(sizes: list[int]) -> list[tuple[int, int, int]]:
+        return [(batch, a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True)]
+
+    def weights(sizes: list[int]) -> list[tuple[int, int, int]]:  # dW = X^T dY
+        return [(a, batch, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True)]
+
+    def inputs(sizes: list[int], first: bool) -> list[tuple[int, int, int]]:  # dX = dY W^T
+        pairs = list(zip(sizes[:-1], sizes[1:], strict=True))
+        return [(batch, b, a) for i, (a, b) in enumerate(pairs) if first or i > 0]
+
+    twice = 2  # twin critics
+    gemms = forward(actor) * 2 + forward(critic) * (3 * twice)
+    gemms += (weights(critic) + inputs(critic, first=False)) * twice  # the critic step
+    gemms += inputs(critic, first=True) * twice  # the policy loss, back to the action
+    gemms += weights(actor) + inputs(actor, first=False)
+    return gemms
+
+
+def gemm_floor(gemms: list[tuple[int, int, int]]):  # -> Callable[[], None]
+    """A function doing exactly these matrix products into preallocated outputs."""
+    ops = [(torch.randn(m, k), torch.randn(k, n), torch.empty(m, n)) for m, k, n in gemms]
+
+    def run() -> None:
+        for a, b, out in ops:
+            torch.mm(a, b, out=out)
+
+    return run
+
+
 def sac_command(repeats: int, peers: bool, json_out: bool, steps_per_repeat: int = 50) -> None:
     """Median time of one SAC gradient step (minibatch sampling included, as in SB3's
     ``train``), ours and SB3's, in blocks of ``steps_per_repeat`` steps taken alternately."""
@@ -266,19 +308,29 @@ def sac_command(repeats: int, peers: bool, json_out: bool, steps_per_repeat: int
     def ours_block() -> None:
         ours.train(steps_per_repeat)
 
+    gemms = sac_gemms(SAC_OBS, SAC_ACT, cfg.minibatch_size, tuple(cfg.hidden))
+    floor_step = gemm_floor(gemms)
+
+    def floor_block() -> None:
+        for _ in range(steps_per_repeat):
+            floor_step()
+
     def sb3_steps() -> None:  # SB3's own loop of one-step calls, as learn() makes them
         for _ in range(steps_per_repeat):
             sb3.train(gradient_steps=1, batch_size=cfg.minibatch_size)
 
     ours_block()  # warm-up
+    floor_block()
     if sb3 is not None:
         sb3_steps()
-    ours_s, sb3_s = [], []
+    ours_s, sb3_s, floor_s = [], [], []
     for _ in range(repeats):
         ours_s.append(time_median(ours_block, 1, 0)[0] / steps_per_repeat)
+        floor_s.append(time_median(floor_block, 1, 0)[0] / steps_per_repeat)
         if sb3 is not None:
             sb3_s.append(time_median(sb3_steps, 1, 0)[0] / steps_per_repeat)
     mine = float(np.median(ours_s))
+    floor = float(np.median(floor_s))
     payload: dict = {
         "bench": "learner",
         "variant": "sac",
@@ -289,10 +341,21 @@ def sac_command(repeats: int, peers: bool, json_out: bool, steps_per_repeat: int
         "repeats": repeats,
         "steps_per_repeat": steps_per_repeat,
         "sac_step_median_s": mine,
+        "gemm_floor_step_s": floor,
+        "gemm_floor_gflop": round(2e-9 * sum(m * k * n for m, k, n in gemms), 4),
+        "floor_ratio": mine / floor,
     }
     rows = [
-        (f"SAC gradient step (batch {cfg.minibatch_size}, 256x256), ours", f"{mine * 1e3:.2f} ms")
+        (f"SAC gradient step (batch {cfg.minibatch_size}, 256x256), ours", f"{mine * 1e3:.2f} ms"),
+        (f"its {len(gemms)} matrix products alone (floor)", f"{floor * 1e3:.2f} ms"),
+        ("ratio ours / floor", f"{mine / floor:.3f}"),
     ]
     versus_sb3(rows, payload, mine, sb3_s if sb3 is not None else None, peers,
                "SB3 SAC.train(gradient_steps=1, batch_size=256)", digits=2)  # fmt: skip
+    if sb3 is not None:
+        theirs = payload["sb3_train_median_s"]
+        payload["floor_over_sb3"] = floor / theirs
+        rows.append(
+            ("floor / SB3: the least ratio any implementation can reach", f"{floor / theirs:.3f}")
+        )
     report("learner (sac)", rows, payload, json_out)
