@@ -13,8 +13,14 @@ lays out, and every word, record and row in it has exactly one writer:
     ``PAUSED`` (Control commands, SIGTERM of the bus), ``WEIGHTS_GEN`` (the newest weights
     generation, set after its first version is in), ``BUS_PID``, and the outbox's
     ``ACKED``/``UNACKED``/``OUTBOX_LEN``/``SENT`` counters (every pump, about 5 ms);
-  - loop words (the loop, when it attaches a generation): ``LOOP_GEN``, the generation it
-    uses; the bus then removes the older segments;
+  - loop words (the loop): ``LOOP_GEN``, the generation it uses (when it attaches one; the
+    bus then removes the older segments); ``ROWS_MADE``, the rows it has made this session
+    (each cycle's row, stored as the first thing `RingRollouts.write` does, before the row
+    goes into the ring or, when the ring is full, into the loop's own held list: a row a
+    SIGKILL interrupts mid-write is counted, so the word is exact once the loop is dead).
+    It is one store per cycle, no allocation, no I/O. The block does not outlive the
+    actor's processes, so with ``--audit`` the bus copies the word into a file
+    (``bus_side.loop_rows``) for ``bench chaos`` to read afterwards;
   - ``stats``: a :class:`~ppor.ipc.seqlock.SeqlockRecord` of the loop's numbers in the fixed
     order of :data:`LOOP_STATS` (NaN: absent), written about once a second by the loop
     process's stats thread (never by the loop itself), read by the bus for its Stats;
@@ -138,14 +144,14 @@ def decode_stats(v: NDArray[np.float64]) -> dict[str, float | int]:
 # ---------------------------------------------------------------------------------- the block
 # bus words, loop words (indices of 8-byte words in their cache lines)
 STOP, PAUSED, WEIGHTS_GEN, BUS_PID, ACKED, UNACKED, OUTBOX_LEN, SENT = range(8)
-LOOP_GEN = 0
+LOOP_GEN, ROWS_MADE = range(2)
 
 
 class ActorBlock:
     """The named block of one actor; see the module docstring."""
 
     MAGIC = 0x31_6B_6C_62_72_6F_70_70  # b"pporblk1", little-endian
-    VERSION = 1
+    VERSION = 2  # 2: the loop word ROWS_MADE
     _HEAD, _BUS, _LOOP = 0, 64, 128
     _STATS = 192
 

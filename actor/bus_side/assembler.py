@@ -102,6 +102,13 @@ class ChunkAssembler:
         )
         return chunk, j + 1
 
+    def rows_in_ring(self) -> int:
+        """Data rows the loop put in the ring that are in no chunk the outbox took (the read
+        ones without their SEAL rows; unread ones counted whole: a SEAL among them, rarely,
+        counts one too many)."""
+        read = int(np.count_nonzero((self._rows["flags"] & SEAL) == 0)) if len(self._rows) else 0
+        return read + self.ring.head - self.ring.tail - self.ring.unreleased
+
     def drained(self) -> bool:
         """Every row the loop wrote is in a chunk the outbox took."""
         return self._ready is None and self.ring.head == self.ring.tail

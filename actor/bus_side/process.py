@@ -41,6 +41,7 @@ from typing import Any
 
 from ppor.actor.bus_side.assembler import ChunkAssembler
 from ppor.actor.bus_side.feeder import WeightsFeeder
+from ppor.actor.bus_side.loop_rows import FINISH, GAVE_UP, ORPHANED, LoopRowsLog
 from ppor.actor.bus_side.outbox import ChunkAudit, ReliableOutbox
 from ppor.actor.bus_side.weights_out import WeightsOut
 from ppor.actor.options import ActorOptions
@@ -49,6 +50,7 @@ from ppor.actor.shared_memory import (
     BUS_PID,
     OUTBOX_LEN,
     PAUSED,
+    ROWS_MADE,
     SENT,
     STOP,
     UNACKED,
@@ -122,6 +124,11 @@ class Bus:
             if opts.audit and opts.run_dir is not None
             else None
         )
+        self.rows_log = (
+            LoopRowsLog(opts.run_dir / "audit", actor_id)
+            if opts.audit and opts.run_dir is not None
+            else None
+        )
         self.outbox = ReliableOutbox(
             transport, opts.run, actor_id, capacity=opts.outbox_capacity,
             resend_s=opts.resend_s, audit=self.audit,
@@ -182,6 +189,11 @@ class Bus:
         o, w = self.outbox, self.block.bus
         w[ACKED], w[UNACKED], w[OUTBOX_LEN], w[SENT] = o.acked, o.unacked, len(o), o.sent
 
+    def _loop_rows(self) -> tuple[int, int, int]:
+        """The loop's rows made, those handed to the outbox, those left in the ring."""
+        a = self.assembler
+        return int(self.block.loop[ROWS_MADE]), a.rows, a.rows_in_ring()
+
     # ---- main -------------------------------------------------------------------------------
     def run(self) -> None:
         """Pump rows and counters until the actor finishes us or is gone."""
@@ -197,7 +209,7 @@ class Bus:
                     self.actor_id,
                     self.opts.flush_s,
                 )
-                self._finish(time.monotonic() + self.opts.flush_s, answer=False)
+                self._finish(time.monotonic() + self.opts.flush_s, answer=False, why=ORPHANED)
                 return
             if self.term and self._term_deadline is None:
                 log.info("actor %s: SIGTERM to the bus process: stopping the loop", self.actor_id)
@@ -207,22 +219,27 @@ class Bus:
                 log.error(
                     "actor %s: the actor did not finish after SIGTERM; exiting", self.actor_id
                 )
-                self._finish(time.monotonic(), answer=False)
+                self._finish(time.monotonic(), answer=False, why=GAVE_UP)
                 return
             self.assembler.pump()
             self._counters()
+            if self.rows_log is not None:
+                self.rows_log.note(*self._loop_rows())
             self.weights.collect()
             req.wake.wait(POLL_S)
             req.wake.clear()
 
-    def _finish(self, deadline: float, answer: bool) -> None:
-        """Send every row left, wait for acks until `deadline`, a last Stats, then close."""
+    def _finish(self, deadline: float, answer: bool, why: int = FINISH) -> None:
+        """Send every row left, wait for acks until `deadline`, a last Stats, then close;
+        `why` (`loop_rows`): the actor asked, or it is gone."""
         while True:
             self.assembler.pump()
             if self.assembler.drained() or time.monotonic() >= deadline:
                 break
             time.sleep(POLL_S)
         rows_left = self.assembler.waiting
+        if self.rows_log is not None:  # before the ack wait, which a kill may cut short
+            self.rows_log.final(*self._loop_rows(), reason=why)
         ok = self.outbox.flush(max(0.0, deadline - time.monotonic())) and rows_left == 0
         self._counters()
         self.node.publish_stats()
@@ -237,6 +254,8 @@ class Bus:
         self.outbox.close()
         if self.audit is not None:
             self.audit.close()
+        if self.rows_log is not None:
+            self.rows_log.close()
         self.t.close()
         self.weights.close()
 

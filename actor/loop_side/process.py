@@ -46,7 +46,7 @@ from ppor.actor.loop_side.rollouts import RingRollouts
 from ppor.actor.loop_side.shared_policy_slot import SharedPolicySlot
 from ppor.actor.loop_side.stats_pump import StatsPump
 from ppor.actor.options import ActorOptions
-from ppor.actor.shared_memory import PAUSED, ActorBlock
+from ppor.actor.shared_memory import PAUSED, ROWS_MADE, ActorBlock
 from ppor.clock import (
     REALTIME_SWITCH_INTERVAL_S,
     FastClock,
@@ -211,7 +211,8 @@ class ActorProcess:
         log.info("actor %s: bus process %d connected", self.actor_id, self.bus.pid)
         base = time.time_ns() // 1000  # µs since the epoch: a restart never reuses a seq
         self.slot = SharedPolicySlot(block)
-        self.rollouts = RingRollouts(block.ring, seq_base=base)
+        made = block.loop[ROWS_MADE : ROWS_MADE + 1]  # the rows made, for a kill's audit
+        self.rollouts = RingRollouts(block.ring, seq_base=base, made=made)
         self.loop = ActorLoop(
             self.env,
             pacer,

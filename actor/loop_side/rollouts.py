@@ -172,8 +172,13 @@ class RingRollouts:
 
     held_what = "rows"
 
-    def __init__(self, ring: RowRing, seq_base: int = 0) -> None:
+    def __init__(
+        self, ring: RowRing, seq_base: int = 0, made: NDArray[np.int64] | None = None
+    ) -> None:
+        """``made``: a one-word view (the block's ``ROWS_MADE``) that every `write` sets to
+        the rows made so far, before the row goes anywhere; a private word without one."""
         self.ring = ring
+        self._made = np.zeros(1, np.int64) if made is None else made
         self.next_seq = seq_base
         self.chunks = 0
         self.pending = 0
@@ -197,6 +202,8 @@ class RingRollouts:
     ) -> None:  # type: ignore[no-untyped-def]
         timed = self.rows % SAMPLE_EVERY == 0
         t0 = time.perf_counter_ns() if timed else 0
+        self.rows += 1
+        self._made[0] = self.rows  # first: a row a kill interrupts here was made
         self._obs[:] = obs
         self._next_obs[:] = next_obs
         self._action[:] = action
@@ -204,7 +211,6 @@ class RingRollouts:
         ROW_SCALARS.pack_into(self._row, self._scalars, self.next_seq, version, episode, reward,
                            logp, terminated, truncated, flag)  # fmt: skip
         self._push()
-        self.rows += 1
         if end:
             self.next_seq += 1
             self.chunks += 1
