@@ -6,10 +6,15 @@ Contract: a run on UR5-sim (``ppor run``'s processes, the actor with ``--audit``
 role once before any twice), each restarted after a random 0.5-3 s. At the end the run is
 stopped cleanly and the audit compares:
 
-- the chunks the actors made and had acknowledged (their audit logs) with the replay
+- the chunks the actors sent and had acknowledged (their audit logs) with the replay
   server's durable log: acknowledged rows lost, rows stored twice, rows stored that no actor
-  made, and rows that differ from what was made (each must be 0); rows made but never
-  acknowledged are counted apart (only a killed actor may lose them);
+  made, and rows that differ from what was made (each must be 0). The promise is about
+  acknowledged rows: rows never acknowledged are counted apart, per actor session, from the
+  loop's own count of the rows it made (``bus_side.loop_rows``): rows made, rows that
+  reached the outbox, rows acknowledged, rows sent but never acknowledged nor stored (lost
+  in flight: only a killed actor's, after its last ack), and the rows a SIGKILL takes with
+  it before they reach the outbox (in the ring, in a partial chunk, or held by the loop).
+  A session whose bus was killed too has only a running count, a lower bound ("≥");
 - the learner's consumed batches (``progress.csv``: batch id, ``batch_digest``) with the
   batches the same assembler cuts from the log: digests that differ and batch ids skipped
   (0), and iterations redone after a kill (counted);
@@ -39,6 +44,7 @@ from typing import Any
 import numpy as np
 import typer
 
+from ppor.actor.bus_side.loop_rows import FINISH, REASONS, LoopRows, last_record
 from ppor.bench.common import report
 from ppor.errors import PporError
 from ppor.protocol import keys
@@ -163,9 +169,12 @@ def audit_rows(folder: Path, run: str) -> dict[str, int]:
         for c in first.values()
         for i in range(len(c))
     )
+    sessions_out = audit_sessions(
+        folder / "audit", sessions, session_acked, acked, set(first), made
+    )
     return {
-        "chunks_made": len(made),
-        "rows_made": sum(len(c) for c in made.values()),
+        "chunks_reached_outbox": len(made),
+        "rows_reached_outbox": sum(len(c) for c in made.values()),
         "chunks_acked": len(acked),
         "rows_acked": sum(len(made[k]) for k in acked if k in made),
         "rows_stored": sum(len(c) for c in first.values()),
@@ -181,6 +190,75 @@ def audit_rows(folder: Path, run: str) -> dict[str, int]:
             len(c) for k, c in made.items() if k not in acked and k not in first
         ),
         **_unacked_losses(sessions, session_acked, acked, set(first), made),
+        **session_totals(sessions_out),
+        "actor_sessions": sessions_out,
+    }
+
+
+def audit_sessions(
+    audit: Path,
+    sessions: dict[str, list[tuple[str, int]]],
+    session_acked: dict[str, set[tuple[str, int]]],
+    acked: set[tuple[str, int]],
+    stored: set[tuple[str, int]],
+    made: dict[tuple[str, int], RolloutChunk],
+) -> list[dict[str, Any]]:
+    """Per actor session (one bus process): the loop's rows made (its own count) against
+    the rows that reached the outbox, were acknowledged, were stored without an ack, were
+    lost in flight, and the rows the session's end took before they reached the outbox
+    (`taken_by_kill`; those in the ring apart). A session whose count is a running record
+    (its bus killed too) is ``made_exact`` False: then ``made`` is a lower bound."""
+    out = []
+    for stem in sorted(
+        set(sessions) | {p.name[: -len(".rows.log")] for p in audit.glob("*.rows.log")}
+    ):
+        chunks = sessions.get(stem, [])
+        rows = [len(made[k]) for k in chunks]
+        sent = sum(rows)
+        got_acked = sum(
+            n for k, n in zip(chunks, rows, strict=True) if k in session_acked.get(stem, ())
+        )
+        unacked = [(k, n) for k, n in zip(chunks, rows, strict=True) if k not in acked]
+        path = audit / f"{stem}.rows.log"
+        rec: LoopRows | None = last_record(path) if path.exists() else None
+        row: dict[str, Any] = {
+            "session": stem,
+            "end": "no count" if rec is None else REASONS[rec.reason],
+            "made": None if rec is None else rec.made,
+            "made_exact": rec is not None and rec.final,
+            "reached_outbox": sent,
+            "acked": got_acked,
+            "stored_without_ack": sum(n for k, n in unacked if k in stored),
+            "lost_in_flight": sum(n for k, n in unacked if k not in stored),
+        }
+        if rec is not None:
+            row["taken_by_kill"] = rec.made - sent
+            row["taken_by_kill_in_ring"] = rec.in_ring
+            row["handed_not_sent"] = rec.to_outbox - sent  # in the outbox's queue at its end
+        out.append(row)
+    return out
+
+
+def session_totals(sessions: list[dict[str, Any]]) -> dict[str, int]:
+    """The sessions' figures summed; a killed session is one that did not end with the
+    actor's finish. ``rows_reached_outbox_not_made`` (the loop's count below what its
+    outbox sent) and ``rows_not_sent_at_a_clean_stop`` must be 0."""
+    counted = [r for r in sessions if r["made"] is not None]
+    killed = [r for r in counted if r["end"] != REASONS[FINISH]]
+    return {
+        "actor_sessions_counted": len(counted),
+        "actor_sessions_without_a_count": len(sessions) - len(counted),
+        "actor_sessions_killed": len(killed),
+        "actor_sessions_count_a_lower_bound": sum(not r["made_exact"] for r in counted),
+        "rows_made_by_loop": sum(r["made"] for r in counted),
+        "rows_taken_by_kill": sum(r["taken_by_kill"] for r in killed),
+        "rows_taken_by_kill_in_ring": sum(r["taken_by_kill_in_ring"] for r in killed),
+        "rows_not_sent_at_a_clean_stop": sum(
+            r["taken_by_kill"] for r in counted if r["end"] == REASONS[FINISH]
+        ),
+        "rows_reached_outbox_not_made": sum(
+            max(0, -r["taken_by_kill"]) for r in counted if r["made_exact"]
+        ),
     }
 
 
@@ -265,10 +343,26 @@ def command(
 ) -> None:
     """Kill -9 the processes of a short UR5-sim service run at random moments; check that no
     acknowledged row is lost or stored twice, that the learner resumes with its optimiser,
-    and what a kill costs the actor."""
+    what a kill costs the actor, and the rows a killed actor takes with it (never acked)."""
     payload = run_campaign(kills, seconds, seed, clock, batch_size, out)
-    rows = [(k, str(v)) for k, v in payload.items() if k not in ("bench", "kills")]
+    lists = ("bench", "kills", "actor_sessions")
+    rows = [(k, str(v)) for k, v in payload.items() if k not in lists]
+    rows += [(f"actor session {r['session']} ({r['end']})", session_line(r))
+             for r in payload["actor_sessions"]]  # fmt: skip
     report("chaos", rows, payload, json_out)
+
+
+def session_line(r: dict[str, Any]) -> str:
+    """One actor session's rows, for the table: made (the loop's count) -> outbox -> acked."""
+    if r["made"] is None:
+        return f"made ? (no count), reached the outbox {r['reached_outbox']}, acked {r['acked']}"
+    made = f"{r['made']}" if r["made_exact"] else f"≥ {r['made']}"
+    return (
+        f"made {made}, reached the outbox {r['reached_outbox']}, acked {r['acked']} "
+        f"(+{r['stored_without_ack']} stored without an ack), lost in flight "
+        f"{r['lost_in_flight']}, taken by the kill {r['taken_by_kill']} "
+        f"({r['taken_by_kill_in_ring']} in the ring)"
+    )
 
 
 def run_campaign(

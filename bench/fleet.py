@@ -221,7 +221,7 @@ def row_accounting(folder: Path, run: str, actor_ids: list[str]) -> dict[str, An
     return {
         "collection_steps_per_s": sum(rates),
         "rows_acted": acted,
-        "rows_made": audit["rows_made"],
+        "rows_made": audit["rows_reached_outbox"],
         "rows_acked": audit["rows_acked"],
         "rows_stored": audit["rows_stored"],
         "rows_lost": audit["acked_rows_lost"],

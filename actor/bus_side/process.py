@@ -13,7 +13,11 @@ no torch), it owns the Zenoh session and all that rides on it:
 - Control: stop, pause and resume become words of the block the loop reads;
 - the rollouts: `ChunkAssembler` cuts the loop's ring rows into chunks, `ReliableOutbox`
   encodes, publishes, resends and takes acks; while the outbox is full the ring is not
-  released, so the loop holds at its next episode end (backpressure, nothing dropped).
+  released, so the loop holds at its next episode end (backpressure, nothing dropped);
+- with ``--audit``: the chunk audit (`ChunkAudit`) and the loop's own row count in a file
+  (`loop_rows.LoopRowsLog`: the block's ``ROWS_MADE`` word, running and at the end), so
+  that ``bench chaos`` can count the rows a SIGKILL of the actor takes before any outbox
+  saw them.
 
 Lifecycle, over one pipe to the actor (pickled messages, never per cycle): the bus says
 ``ready`` once its session and subscriptions are up, or ``failed`` with a one-line reason
