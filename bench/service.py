@@ -14,6 +14,7 @@ actor). Each own overrun comes with where its period went
 from __future__ import annotations
 
 import contextlib
+import csv
 import json
 import os
 import tempfile
@@ -35,12 +36,15 @@ from ppor.bench.stalls import (
     split_events,
     unaccounted,
 )
+from ppor.cores import format_cores, usable_cores
 from ppor.errors import PporError
+from ppor.learner.knobs import is_replay_knob, knob_args, with_train_knobs
 from ppor.protocol import keys
 from ppor.protocol.messages import Receiver, Stats
 from ppor.protocol.transport import free_port
 
 
+@with_train_knobs
 def command(
     cycles: int = typer.Option(5000, min=10, help="actor control cycles to measure"),
     clock: str = typer.Option("realtime", help="realtime (the UR5 reacher's dt, 40 ms) or fast"),
@@ -59,21 +63,28 @@ def command(
     ),
     out: Path | None = typer.Option(None, help="run folder (default: a temporary one)"),
     json_out: bool = typer.Option(False, "--json", help="one JSON line"),
+    knobs: dict | None = None,
 ) -> None:
-    """Start replay server, learner and actor (ur5-sim) and measure the actor's real time."""
+    """Start replay server, learner and actor (ur5-sim) and measure the actor's real time.
+    Every learner flag of ``ppor train`` applies, as in ``ppor run``, so a preset can be
+    measured as it would run."""
     from ppor.learner.families import build_train_config
     from ppor.learner.sac.presets import SACConfig
     from ppor.service.run import Service, ServicePlan, last_error_line
     from ppor.ur5.sim.reacher import DT  # the actor's period on ur5-sim in realtime
 
-    variant, _, cfg = build_train_config("ur5-sim", variant, None, None)
+    knobs = knobs or {}
+    variant, _, cfg = build_train_config("ur5-sim", variant, None, knobs)
     folder = out or Path(tempfile.mkdtemp(prefix="ppor-bench-service-"))
     mine, other = other_cpu()
     plan = ServicePlan(
         env="ur5-sim", variant=variant, steps=10**9, clock=clock, out=folder,
-        port=free_port(), extra_actor=["--max-steps", str(cycles)],
+        port=free_port(), actor_flags={"max_steps": cycles},
         loop_cpu=mine if isolate else None,
+        extra_learner=knob_args(knobs), extra_replay=knob_args(knobs, is_replay_knob),
     )  # fmt: skip
+    if mine is not None and not isolate:  # the loop alone pinned below; its bus, as before, off
+        plan.extra_actor = ["--bus-cores", format_cores(usable_cores() - {mine})]
     latest: dict[str, dict] = {}
     lags: list[int] = []  # the learner's newest weights version minus the actor's, sampled
     rx = Receiver(Stats, run=plan.run)
@@ -190,6 +201,8 @@ def command(
             learner_sample_wait_s=lrn.get("sample_wait_s"),
             replay_fifo_size=rep.get("size"),
         )
+    else:
+        payload.update(learner_keeps_up(folder, cfg.batch_size * DT))
     steps = a.get("steps") or 0
     actor_wall = a.get("wall_s")
     if steps and actor_wall:
@@ -201,6 +214,25 @@ def command(
     wrong = unaccounted("overruns", attribution, overruns)
     if wrong is not None:
         raise PporError(f"bench service: {wrong} (run folder {folder})")
+
+
+def learner_keeps_up(folder: Path, batch_robot_s: float) -> dict:
+    """Whether every PPO-family iteration (its on- and off-policy stages and recompute, as
+    progress.csv's ``iteration_s``) finished within the robot time of one batch: then the
+    learner keeps up with the arm, whatever it does per transition."""
+    path = folder / "progress.csv"
+    try:
+        with path.open() as f:
+            times = [float(r["iteration_s"]) for r in csv.DictReader(f) if r.get("iteration_s")]
+    except (OSError, ValueError, KeyError) as e:
+        raise PporError(f"bench service: no readable iteration times in {path} ({e})") from None
+    worst = max(times) if times else None
+    return {
+        "learner_iteration_s_max": worst,
+        "learner_iteration_s_median": float(np.median(times)) if times else None,
+        "batch_robot_s": batch_robot_s,
+        "learner_keeps_up": worst is not None and worst <= batch_robot_s,
+    }
 
 
 def actor_record(folder: Path, actor_id: str) -> dict:

@@ -267,3 +267,20 @@ def test_a_missing_actor_record_is_an_error_not_0_overruns(tmp_path) -> None:
     doc = {"stats": {"overruns": 1}, "overrun_events_ns": [[5, 6]]}
     (tmp_path / "actor-a0.json").write_text(json.dumps(doc))
     assert actor_record(tmp_path, "a0") == doc
+
+
+def test_the_service_bench_says_whether_the_learner_kept_up_from_its_iteration_times(
+    tmp_path,
+) -> None:
+    from ppor.bench.service import learner_keeps_up
+
+    rows = "iteration,iteration_s,steps\n1,1.4,800\n2,6.7,1600\n3,2.4,2400\n"
+    (tmp_path / "progress.csv").write_text(rows)
+    got = learner_keeps_up(tmp_path, 32.0)
+    assert got["learner_keeps_up"] and got["learner_iteration_s_max"] == 6.7
+    assert got["learner_iteration_s_median"] == 2.4 and got["batch_robot_s"] == 32.0
+    assert not learner_keeps_up(tmp_path, 6.0)["learner_keeps_up"]  # one iteration too long
+    (tmp_path / "progress.csv").write_text("iteration,steps\n")
+    assert not learner_keeps_up(tmp_path, 32.0)["learner_keeps_up"]  # no iterations: not shown
+    with pytest.raises(PporError, match="no readable iteration times"):
+        learner_keeps_up(tmp_path / "missing", 32.0)
