@@ -2,7 +2,8 @@
 
 Its flags are the fields of `ActorOptions` made with `options.flag` (``actor.options``):
 `with_actor_flags` turns each into a typer option (its flag, type, default, help and
-bounds), and the command receives them as one `ActorOptions`.
+bounds), and the command receives them as one `ActorOptions`; `with_run_actor_flags` adds
+the ones ``ppor run`` forwards to its actors (``options.run_flag_fields``) to that command.
 """
 
 from __future__ import annotations
@@ -17,32 +18,71 @@ from typing import Any
 
 import typer
 
-from ppor.actor.options import ActorOptions, Flag
+from ppor.actor.options import (
+    ActorOptions,
+    Flag,
+    default_of,
+    flag_fields,
+    flag_name,
+    run_flag_fields,
+)
+from ppor.cores import parse_cores
 from ppor.errors import PporError
 
 
-def with_actor_flags(fn: Callable[[ActorOptions], None]) -> Callable[..., None]:
-    """A typer command taking every flag of `ActorOptions`, which calls ``fn(options)``."""
+def _flag_params(chosen: list[dataclasses.Field], prefix: str = "") -> list[inspect.Parameter]:
+    """One keyword-only typer parameter per flagged field (flag, type, default, help, bounds)."""
     hints = typing.get_type_hints(ActorOptions)
     params = []
-    for f in dataclasses.fields(ActorOptions):
-        spec: Flag | None = f.metadata.get("flag")
-        if spec is None:
-            continue
-        default = f.default_factory() if f.default is dataclasses.MISSING else f.default  # type: ignore[misc]
-        name = spec.name or "--" + f.name.replace("_", "-")
-        option = typer.Option(default, name, help=spec.help, min=spec.min, max=spec.max)
+    for f in chosen:
+        spec: Flag = f.metadata["flag"]
+        option = typer.Option(
+            default_of(f), flag_name(f), help=prefix + spec.help, min=spec.min, max=spec.max
+        )
         params.append(
             inspect.Parameter(
                 f.name, inspect.Parameter.KEYWORD_ONLY, default=option, annotation=hints[f.name]
             )  # fmt: skip
         )
+    return params
+
+
+def _plain(given: dict[str, Any]) -> dict[str, Any]:
+    """Typer's values as the dataclass's (a repeated option arrives as a tuple)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in given.items()}
+
+
+def with_actor_flags(fn: Callable[[ActorOptions], None]) -> Callable[..., None]:
+    """A typer command taking every flag of `ActorOptions`, which calls ``fn(options)``."""
+    params = _flag_params(flag_fields())
 
     @functools.wraps(fn)
     def command(**given: Any) -> None:
-        fn(ActorOptions(**{k: list(v) if isinstance(v, tuple) else v for k, v in given.items()}))
+        fn(ActorOptions(**_plain(given)))
 
     command.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+    command.__annotations__ = {p.name: p.annotation for p in params}
+    return command
+
+
+def with_run_actor_flags(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Adds the actor's flags that ``ppor run`` forwards (`options.run_flag_fields`) to a
+    typer command, which receives them as one ``actor_flags`` dict (field -> value)."""
+    sig = inspect.signature(fn, eval_str=True)
+    own = [p for p in sig.parameters.values() if p.name != "actor_flags"]
+    extra = _flag_params(run_flag_fields(), prefix="Each actor's: ")
+    clash = {p.name for p in own} & {p.name for p in extra}
+    if clash:
+        raise TypeError(f"{fn.__name__}: its own options shadow the actor's {sorted(clash)}")
+    added = {p.name for p in extra}
+
+    @functools.wraps(fn)
+    def command(*args: Any, **kwargs: Any) -> Any:
+        flags = _plain({k: kwargs.pop(k) for k in added if k in kwargs})
+        return fn(*args, actor_flags=flags, **kwargs)
+
+    params = own + extra
+    command.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
     command.__annotations__ = {p.name: p.annotation for p in params}
     return command
 
@@ -57,6 +97,8 @@ def actor(opts: ActorOptions) -> None:
     if opts.audit and opts.run_dir is None:
         raise PporError("--audit writes into --run-dir: give one")
     check_link_flags(opts.state, opts.firmware)
+    if opts.bus_cores is not None:
+        parse_cores(opts.bus_cores, "--bus-cores")  # refused here, before anything starts
     code = run_actor(opts)
     if code:
         raise typer.Exit(code)

@@ -5,12 +5,17 @@ Each field of `ActorOptions` is a setting of the actor, with its default; a fiel
 these fields: name, type, default, help, bounds), and the others are settings only code
 changes (tests, benchmarks). The loop's process and its bus process both get the same
 instance. Where a default is not a plain constant, the help says where it comes from.
+
+``ppor run`` takes the flags of `run_flag_fields` too and hands them to every actor it
+starts; it sets `RUN_OWNED` itself, per actor or from its own flags, and `ARM_ONLY` has no
+meaning for its simulated actors. `actor_argv` is the way back from an `ActorOptions` to
+the command line that makes it.
 """
 
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import MISSING, Field, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +84,11 @@ class ActorOptions:
         max=99,
     )
     audit: bool = flag(False, "Record every chunk made and acked in RUN_DIR/audit (chaos).")
+    bus_cores: str | None = flag(
+        None,
+        "Cores the bus process and the loop's helper threads keep to, e.g. 0-2 (with taskset "
+        "-c 3 for the loop: off its core); default: the actor's own (its affinity).",
+    )
     # settings without a flag
     outbox_capacity: int = 4096  # chunks queued or unacked before the ring fills
     stats_s: float = 1.0  # period of the Stats the bus publishes, and of the stats pump
@@ -87,3 +97,61 @@ class ActorOptions:
 
     def resolved_id(self) -> str:
         return self.actor_id or f"{self.robot}-{os.getpid()}"
+
+
+# Set by ``ppor run`` for each actor it starts (id, seed, hub, run folder, its core split,
+# lockstep share) or from its own flags of the same name (--env, --clock): not forwarded.
+RUN_OWNED = frozenset(
+    {"robot", "env", "clock", "run", "actor_id", "seed", "listen", "connect", "zenoh_config",
+     "lockstep_batch", "run_dir", "bus_cores"}
+)  # fmt: skip
+# Only for a real arm (``--robot ur5``), never the main job's simulated actors.
+ARM_ONLY = frozenset({"host", "port", "dashboard_port", "state", "rtde_port", "firmware"})
+
+
+def flag_fields() -> list[Field]:
+    """The fields of `ActorOptions` that are flags of ``ppor actor``, in declaration order."""
+    return [f for f in fields(ActorOptions) if "flag" in f.metadata]
+
+
+def run_flag_fields() -> list[Field]:
+    """The actor's flags that ``ppor run`` takes and gives to each of its actors."""
+    return [f for f in flag_fields() if f.name not in RUN_OWNED | ARM_ONLY]
+
+
+def flag_name(f: Field) -> str:
+    """The command-line spelling of a flagged field: ``--rt-priority``, ``--resend``."""
+    spec: Flag = f.metadata["flag"]
+    return spec.name or "--" + f.name.replace("_", "-")
+
+
+def default_of(f: Field) -> Any:
+    """A field's default value (a fresh list for a list field)."""
+    return f.default_factory() if f.default is MISSING else f.default  # type: ignore[misc]
+
+
+def changed_actor_flags(given: dict[str, Any]) -> dict[str, Any]:
+    """Of the flags given (field -> value), the ones off their defaults."""
+    defaults = {f.name: default_of(f) for f in flag_fields()}
+    return {k: v for k, v in given.items() if v != defaults[k]}
+
+
+def actor_argv(opts: ActorOptions) -> list[str]:
+    """The ``ppor actor`` flags that make `opts`: each flagged field off its default, as a
+    user would type it (a bool as ``--audit``/``--no-audit``, a list as a repeated flag)."""
+    argv: list[str] = []
+    for f in flag_fields():
+        value = getattr(opts, f.name)
+        if value == default_of(f):
+            continue
+        name = flag_name(f)
+        if isinstance(value, bool):
+            argv.append(name if value else "--no-" + name[2:])
+        elif isinstance(value, list):
+            for item in value:
+                argv += [name, str(item)]
+        elif value is None:
+            raise ValueError(f"{name}: no flag unsets it to None")
+        else:
+            argv += [name, str(value)]
+    return argv

@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
+from ppor.cores import usable_cores
 from ppor.finite_json import json_line
 from ppor.replaymath.buffer import Batch
 
@@ -75,11 +76,11 @@ def training_load(cpu: int | None = None) -> Iterator[subprocess.Popen]:
 
 
 def other_cpu() -> tuple[int | None, int | None]:
-    """(this process's core, another core) when there are two, else (None, None)."""
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-    except AttributeError:
+    """(this process's core, another core) of the ones it may use (`usable_cores`: an outer
+    ``taskset`` holds) when there are two, else (None, None)."""
+    if not hasattr(os, "sched_setaffinity"):
         return None, None
+    cpus = sorted(usable_cores())
     return (cpus[0], cpus[1]) if len(cpus) >= 2 else (None, None)
 
 

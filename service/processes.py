@@ -13,6 +13,8 @@ from pathlib import Path
 
 import typer
 
+from ppor.actor.commands import with_run_actor_flags
+from ppor.actor.options import changed_actor_flags
 from ppor.errors import PporError
 from ppor.learner.knobs import (
     is_replay_knob,
@@ -171,6 +173,7 @@ def learner(
         raise PporError(f"learner ended in state {proc.state}")
 
 
+@with_run_actor_flags
 @with_train_knobs
 def run(
     env: str = typer.Option("ur5-sim", help="ur5-sim (simulated UR5-2D), fetchreach-dense, ..."),
@@ -200,11 +203,18 @@ def run(
         None, help="zenoh json5 config of the hub (a router: TLS listener, auth)"
     ),
     knobs: dict | None = None,
+    actor_flags: dict | None = None,
 ) -> None:
     """The main job: replay server, learner and N actors as processes, with the live status.
 
     Every learner flag of ``ppor train`` applies (the preset's value stands where one is not
-    given); the replay server gets the ones it needs (batches, capacity, recompute)."""
+    given); the replay server gets the ones it needs (batches, capacity, recompute). The
+    actor's flags marked "Each actor's" go to every actor, with the defaults of ``ppor
+    actor``, and each actor records them in RUN/actor-<id>.json. The others are ppor run's
+    own: it sets --actor-id, --seed, --run-dir, --run, --connect/--zenoh-config, --env,
+    --clock, --lockstep-batch and --bus-cores per actor (from --actors, --seed, --out,
+    --port, --zenoh-config, --env, --clock, --lockstep and --loop-core), and a real arm's
+    flags (--robot ur5, --host, ...) have no meaning for its simulated actors."""
     from ppor.learner.families import build_train_config, family_of
     from ppor.service.run import ServicePlan, resolve_loop_core, run_service
 
@@ -221,6 +231,7 @@ def run(
         loop_cpu=resolve_loop_core(loop_core, clock, actors),
         extra_learner=knob_args(knobs), extra_replay=knob_args(knobs, is_replay_knob),
         zenoh_config=zenoh_config, hub_config=hub_config,
+        actor_flags=changed_actor_flags(actor_flags or {}),
     )  # fmt: skip
     if lockstep:
         plan.lockstep_batch(cfg.batch_size)  # refused here, before anything starts

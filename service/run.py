@@ -26,7 +26,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+from ppor.actor.options import RUN_OWNED, ActorOptions, actor_argv
+from ppor.cores import check_core, format_cores, usable_cores
 from ppor.errors import PporError
 from ppor.protocol import keys
 from ppor.protocol.messages import Control, Encoder
@@ -53,6 +56,8 @@ class ServicePlan:
     extra_learner: list[str] = field(default_factory=list)
     extra_replay: list[str] = field(default_factory=list)
     extra_actor: list[str] = field(default_factory=list)
+    # every actor's flags off their defaults (options.run_flag_fields: field -> value)
+    actor_flags: dict[str, Any] = field(default_factory=dict)
     # zenoh configs: of every child (clients; the file says where the hub is), of the hub
     zenoh_config: str | None = None
     hub_config: str | None = None
@@ -113,36 +118,31 @@ def resolve_loop_core(spec: str, clock: str, actors: int = 1) -> int | None:
     """``--loop-core``: ``auto`` (the last core, for one realtime actor on a machine with
     two or more), ``off``, or a core number. ``auto`` leaves the rest to the scheduler: a
     fast clock's loops are busy loops, which one core would only slow down, and several
-    realtime loops on one core spin (the last 2 ms before each deadline) in each other's way."""
+    realtime loops on one core spin (the last 2 ms before each deadline) in each other's way.
+    Only cores this process may use count (`ppor.cores.usable_cores`: an outer ``taskset``)."""
     if spec == "off":
         return None
     if spec == "auto":
-        if clock != "realtime" or actors != 1 or not hasattr(os, "sched_getaffinity"):
+        if clock != "realtime" or actors != 1 or not hasattr(os, "sched_setaffinity"):
             return None
-        cpus = sorted(os.sched_getaffinity(0))
+        cpus = sorted(usable_cores())
         return cpus[-1] if len(cpus) >= 2 else None
     try:
         core = int(spec)
     except ValueError:
         raise PporError(f"--loop-core {spec!r}: auto, off, or a core number") from None
-    _check_core(core, "--loop-core")
+    check_core(core, "--loop-core")
     return core
 
 
-def _check_core(core: int, what: str) -> None:
-    """Refuse a core this process may not use (absent, or outside its ``taskset``)."""
-    cpus = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
-    if cpus and core not in cpus:
-        raise PporError(f"{what} {core}: this process may use cores {sorted(cpus)}")
-
-
 def loop_core_split(loop_cpu: int | None) -> tuple[set[int] | None, set[int] | None]:
-    """(the actors' cores, everyone else's) for ``ServicePlan.loop_cpu``; (None, None) where
-    there is no second core to keep the rest on, or no affinity on this platform."""
-    if loop_cpu is None or not hasattr(os, "sched_getaffinity"):
+    """(the actors' cores, everyone else's: the rest of `usable_cores`) for
+    ``ServicePlan.loop_cpu``; (None, None) where there is no second core to keep the rest
+    on, or no affinity on this platform."""
+    if loop_cpu is None or not hasattr(os, "sched_setaffinity"):
         return None, None
-    _check_core(loop_cpu, "loop core")
-    rest = os.sched_getaffinity(0) - {loop_cpu}
+    check_core(loop_cpu, "loop core")
+    rest = set(usable_cores() - {loop_cpu})
     return ({loop_cpu}, rest) if rest else (None, None)
 
 
@@ -184,20 +184,35 @@ def child_commands(plan: ServicePlan, batch_size: int) -> dict[str, list[str]]:
         "learner": _cmd(*learner),
     }
     for i, aid in enumerate(plan.actor_ids):
-        actor_bus = [
-            "--run",
-            plan.run,
-            *(where or ["--connect", plan.actor_connect or plan.endpoint]),
-        ]
-        actor = [
-            "actor", "--robot", "sim", "--env", plan.env, "--clock", plan.clock,
-            "--seed", str(plan.seed + i), "--actor-id", aid, "--run-dir", str(plan.out),
-            *actor_bus,
-        ]  # fmt: skip
-        if plan.lockstep:
-            actor += ["--lockstep-batch", str(plan.lockstep_batch(plan.batch_size or batch_size))]
-        cmds[plan.actor_name(aid)] = _cmd(*actor, *plan.extra_actor)
+        argv = actor_argv(actor_options(plan, i, batch_size))
+        cmds[plan.actor_name(aid)] = _cmd("actor", *argv, *plan.extra_actor)
     return cmds
+
+
+def actor_options(plan: ServicePlan, index: int, batch_size: int) -> ActorOptions:
+    """The options of the plan's actor number `index`: the user's actor flags
+    (``plan.actor_flags``) and what ``ppor run`` sets per actor (``options.RUN_OWNED``)."""
+    owned = sorted(plan.actor_flags.keys() & RUN_OWNED)
+    if owned:
+        raise PporError(f"ppor run sets the actor's {', '.join(owned)} itself, per actor")
+    # the cores the rest of the run keeps to (`loop_core_split`; also once the hub is there)
+    confined = plan.loop_cpu is not None and hasattr(os, "sched_setaffinity")
+    rest = usable_cores() - {plan.loop_cpu} if confined else None
+    return ActorOptions(
+        **plan.actor_flags,
+        env=plan.env,
+        clock=plan.clock,
+        run=plan.run,
+        actor_id=plan.actor_ids[index],
+        seed=plan.seed + index,
+        run_dir=plan.out,
+        zenoh_config=plan.zenoh_config,
+        connect=[] if plan.zenoh_config else [plan.actor_connect or plan.endpoint],
+        lockstep_batch=(
+            plan.lockstep_batch(plan.batch_size or batch_size) if plan.lockstep else None
+        ),
+        bus_cores=format_cores(rest) if rest else None,  # off the loop's core
+    )
 
 
 class Service:

@@ -8,8 +8,9 @@ loop goes on with the weights it has (no rollouts leave: the ring fills, and the
 holds at an episode end as for a full outbox). `SharedStop` is the loop's stop flag: this
 process's own, or the bus's ``STOP`` word (a Control stop, SIGTERM of the bus).
 
-The bus and this process's helper threads keep off the loop's core when the loop is
-confined to one (`bus_cores`, `keep_off_loop_core`).
+The bus and this process's helper threads keep to ``--bus-cores`` when given (``ppor run``
+gives the cores it keeps off the loop's), else to the actor's own (`bus_cores`,
+`keep_off_loop_core`): never to a core outside an outer ``taskset`` unless told.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from typing import Any
 from ppor.actor.options import ActorOptions
 from ppor.actor.shared_memory import STOP, WEIGHTS_GEN, ActorBlock
 from ppor.clock import set_realtime_priority
+from ppor.cores import parse_cores
 from ppor.errors import PporError
 from ppor.ipc.segment import Segment
 from ppor.ipc.spawn import bare_main
@@ -50,27 +52,24 @@ class SharedStop:
         self.local.set()
 
 
-def bus_cores() -> set[int] | None:
-    """The cores the actor's loop may not use, when it is confined to some (``taskset``, a
-    benchmark): the bus keeps to those, so that its system calls never run on the loop's
-    core. On a kernel that does not preempt kernel code (``PREEMPT_NONE``) the loop would
-    otherwise wait for them to finish whenever its wake-up came during one."""
-    if not hasattr(os, "sched_getaffinity"):
-        return None
-    rest = set(range(os.cpu_count() or 1)) - os.sched_getaffinity(0)
-    return rest or None
+def bus_cores(opts: ActorOptions) -> frozenset[int] | None:
+    """The cores the bus process and the loop's helper threads keep to: ``--bus-cores``, or
+    None (they keep the actor's own, `ppor.cores.usable_cores`, as inherited). ``ppor run``
+    gives the cores it keeps off the loop's when it confines the loop to one: then the
+    bus's system calls never run on the loop's core. On a kernel that does not preempt
+    kernel code (``PREEMPT_NONE``) the loop would otherwise wait for them to finish whenever
+    its wake-up came during one."""
+    return None if opts.bus_cores is None else parse_cores(opts.bus_cores, "--bus-cores")
 
 
-def keep_off_loop_core() -> set[int] | None:
+def keep_off_loop_core(cores: frozenset[int] | None) -> None:
     """Move the calling helper thread of the loop's process (stats pump, bus log forwarder)
-    onto the cores the loop may not use, when it is confined to some: as for the bus, their
-    system calls then never delay the loop's wake-up on its core, so a stall that the loop
-    core's probe shares is the host's, not ours. The cores it moved to, or None."""
-    rest = bus_cores()
-    if rest:
+    onto `cores` (`bus_cores`; None: it stays): as for the bus, their system calls then
+    never delay the loop's wake-up on its core, so a stall that the loop core's probe shares
+    is the host's, not ours."""
+    if cores and hasattr(os, "sched_setaffinity"):
         with contextlib.suppress(OSError):
-            os.sched_setaffinity(0, rest)  # 0: this thread only
-    return rest
+            os.sched_setaffinity(0, cores)  # 0: this thread only
 
 
 class BusProcess:
@@ -112,7 +111,7 @@ class BusProcess:
                 logs,
                 os.getpid(),
                 self.started,
-                bus_cores(),
+                bus_cores(self.opts),
             ),
             name="ppor-actor-bus",
             daemon=True,
@@ -189,7 +188,7 @@ class BusProcess:
 
     def _forward_logs(self) -> None:
         """Log the bus's records here; at end-of-file the bus is gone: say so if unplanned."""
-        keep_off_loop_core()
+        keep_off_loop_core(bus_cores(self.opts))
         if self.priority:
             set_realtime_priority(self.priority)
         logs = self._logs

@@ -39,7 +39,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from ppor.actor.loop_side.bus_handle import BusProcess, SharedStop
+from ppor.actor.loop_side.bus_handle import BusProcess, SharedStop, bus_cores
 from ppor.actor.loop_side.loop import ActorLoop, LoopConfig
 from ppor.actor.loop_side.pacing import EnvPaced, Pacer
 from ppor.actor.loop_side.rollouts import RingRollouts
@@ -226,7 +226,9 @@ class ActorProcess:
             stop=SharedStop(block, self.stop),
             paused=lambda: bool(block.bus[PAUSED]),
         )
-        self.pump = StatsPump(block, self.loop_values, opts.stats_s, self.helper_priority)
+        self.pump = StatsPump(
+            block, self.loop_values, opts.stats_s, self.helper_priority, bus_cores(opts)
+        )
         self.pump.start()
         log.info(
             "actor %s: waiting for weights on %s (rollouts to %s)",

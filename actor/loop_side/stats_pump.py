@@ -1,7 +1,7 @@
 """The loop's numbers into shared memory, about once a second, on a thread beside the loop.
 
-`StatsPump` runs at the helpers' priority (below the loop's), on the cores the loop may
-not use when it is confined to some (`bus_handle.keep_off_loop_core`). Each summary (the
+`StatsPump` runs at the helpers' priority (below the loop's), on the cores the bus keeps
+to (``--bus-cores``, `bus_handle.keep_off_loop_core`) when given. Each summary (the
 percentile work of the loop's telemetry, the slot's and the ring's numbers) goes into the
 block's stats record (``actor.shared_memory``), which the bus publishes as Stats; its CPU
 time, which is the time it holds the GIL, is reported as ``stats_thread_ms_*``. The loop
@@ -31,8 +31,10 @@ class StatsPump:
         source: Callable[[], dict[str, Any]],
         period_s: float,
         priority: int = 0,
+        cores: frozenset[int] | None = None,
     ) -> None:
         self.block = block
+        self.cores = cores  # to keep to, off the loop's (None: the process's own)
         self.source = source
         self.period_s = period_s
         self.priority = priority
@@ -49,7 +51,7 @@ class StatsPump:
         return self
 
     def _loop(self) -> None:
-        keep_off_loop_core()
+        keep_off_loop_core(self.cores)
         if self.priority:
             set_realtime_priority(self.priority)
         while not self._stop.wait(self.period_s):

@@ -52,4 +52,33 @@ def test_the_help_lists_exactly_the_flagged_fields() -> None:
         name = f.metadata["flag"].name or "--" + f.name.replace("_", "-")
         assert name in text, name
     assert "--ring-rows" not in text and "--stats-s" not in text
-    assert len(flagged) == 23
+    assert len(flagged) == 24
+
+
+def test_actor_argv_is_the_way_back_to_the_options() -> None:
+    from ppor.actor.options import actor_argv
+
+    opts = ActorOptions(
+        robot="ur5", host="10.0.0.2", connect=["tcp/a:1", "tcp/b:2"], run_dir=Path("out"),
+        resend_s=0.5, rt_priority=0, audit=True, bus_cores="0-2", max_steps=7,
+    )  # fmt: skip
+    argv = actor_argv(opts)
+    assert _parse(argv) == opts
+    assert "--resend" in argv and "--audit" in argv and argv.count("--connect") == 2
+    assert actor_argv(ActorOptions()) == []  # the defaults need no flag
+
+
+def test_ppor_run_takes_the_actors_flags_but_the_ones_it_sets_itself() -> None:
+    from ppor.actor.options import ARM_ONLY, RUN_OWNED, flag_fields, flag_name, run_flag_fields
+    from ppor.cli import app
+
+    text = CliRunner().invoke(app, ["run", "--help"], env={"COLUMNS": "200"}).output
+    forwarded = {f.name for f in run_flag_fields()}
+    assert forwarded == {f.name for f in flag_fields()} - RUN_OWNED - ARM_ONLY
+    assert {"rt_priority", "chunk_max", "max_steps"} <= forwarded
+    for f in run_flag_fields():
+        assert flag_name(f) in text, flag_name(f)
+    assert "Each actor's: SCHED_FIFO" in " ".join(text.split())
+    for owned in (["--actor-id", "x"], ["--bus-cores", "0"], ["--host", "10.0.0.2"]):
+        refused = CliRunner().invoke(app, ["run", *owned])
+        assert refused.exit_code == 2 and "No such option" in refused.output, refused.output

@@ -1,7 +1,8 @@
 """Issue 23, item 6: in the loop's process, only the loop keeps to the loop's core. The
-stats pump, a real thread of the actor on a real shared block, moves to the other cores
-when the process is confined to one (as ``ServicePlan.loop_cpu`` starts the actor), so its
-system calls never delay the loop's wake-up there; unconfined, it stays where it was."""
+stats pump, a real thread of the actor on a real shared block, moves to the bus's cores
+when the process is confined to one and told them (as ``ServicePlan.loop_cpu`` starts the
+actor, with ``--bus-cores``), so its system calls never delay the loop's wake-up there;
+untold, it stays where it was."""
 
 from __future__ import annotations
 
@@ -16,12 +17,14 @@ CHILD = """
 import json, os, sys, time
 confine = sys.argv[1] == "confined"
 loop_core = max(os.sched_getaffinity(0))
+rest = frozenset(os.sched_getaffinity(0) - {loop_core})
 if confine:
     os.sched_setaffinity(0, {loop_core})
 from ppor.actor.loop_side.stats_pump import StatsPump
 from ppor.actor.shared_memory import ActorBlock
 block = ActorBlock.create(3, 2, ring_rows=16)
-pump = StatsPump(block, lambda: {"steps": 1}, period_s=0.01).start()
+pump = StatsPump(block, lambda: {"steps": 1}, period_s=0.01, cores=rest if confine else None)
+pump.start()
 time.sleep(0.3)  # it has published a few times
 pump_cores = sorted(os.sched_getaffinity(pump._thread.native_id))
 main_cores = sorted(os.sched_getaffinity(0))
@@ -47,6 +50,5 @@ def test_the_stats_pump_keeps_off_the_loop_core() -> None:
     got = run("confined")
     assert got["main"] == [got["loop_core"]]  # the loop's thread keeps its core
     assert got["pump"] and got["loop_core"] not in got["pump"]
-    if set(range(os.cpu_count() or 1)) == os.sched_getaffinity(0):
-        free = run("free")  # not confined: nothing to keep off, it stays on every core
-        assert free["pump"] == free["main"] == sorted(os.sched_getaffinity(0))
+    free = run("free")  # not told: it stays on the process's cores
+    assert free["pump"] == free["main"] == sorted(os.sched_getaffinity(0))

@@ -240,3 +240,40 @@ def test_child_commands_carry_the_flags_each_process_needs() -> None:
     assert "--ent-coef" not in learner
     for cmd in (learner, replay, actor):
         assert "--zenoh-config c.json5" in cmd and "--connect" not in cmd
+
+
+def test_ppor_run_forwards_the_actors_flags_to_the_actor(tmp_path) -> None:
+    """The actor's flags reach every actor of the main job: it stops itself after
+    ``--max-steps`` (which ends the run), keeps ``--chunk-max`` rows per chunk in the replay
+    log (10 chunks or more for 300 rows), and records them all in its actor-<id>.json,
+    beside the ones ppor run set for it."""
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable, "-m", "ppor.cli", "run", "--clock", "fast", "--no-status",
+        "--steps", "100000", "--out", str(out), "--port", str(free_port()),
+        "--batch-size", "200", "--minibatch-size", "50", "--epochs", "1", "--off-epochs", "1",
+        "--max-steps", "300", "--chunk-max", "32", "--rt-priority", "3", "--resend", "0.5",
+    ]  # fmt: skip
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    doc = json.loads((out / "actor-a0.json").read_text())
+    opts = doc["options"]
+    assert (opts["max_steps"], opts["chunk_max"], opts["rt_priority"]) == (300, 32, 3)
+    assert opts["resend_s"] == 0.5 and opts["actor_id"] == "a0" and opts["seed"] == 0
+    assert doc["stats"]["steps"] == 300
+    chunks = ChunkLog(out / "replay" / "chunks.log", fsync=False).records
+    assert chunks >= 10  # 300 rows at 32 a chunk (256 would have made a few)
+
+
+def test_child_commands_give_each_actor_the_flags_and_its_own_settings() -> None:
+    from ppor.service.run import child_commands
+
+    p = ServicePlan(out=Path("runs/x"), actors=2, seed=5, actor_flags={"chunk_max": 32})
+    cmds = child_commands(p, 2000)
+    for i, name in enumerate(("actor-a0", "actor-a1")):
+        actor = " ".join(cmds[name])
+        assert f"--actor-id a{i} " in actor and f"--seed {5 + i}" in actor
+        assert "--chunk-max 32" in actor and "--run-dir runs/x" in actor
+    owned = ServicePlan(out=Path("runs/x"), actor_flags={"seed": 3})
+    with pytest.raises(PporError, match="sets the actor's seed itself"):
+        child_commands(owned, 2000)
