@@ -202,6 +202,10 @@ def test_the_link_stops_the_arm_when_the_actor_dies() -> None:
             time.sleep(0.2)
             killed = time.monotonic()
             os.kill(actor.pid, signal.SIGKILL)
+            # the kill is sent by now: speedj received after this are the link's, while one
+            # taken before it may have been the actor's last (a loaded host can hold this
+            # process between the two clock reads for ticks on end)
+            kill_sent = time.monotonic()
             actor.join(5)
 
             def closed() -> bool:
@@ -243,7 +247,8 @@ def test_the_link_stops_the_arm_when_the_actor_dies() -> None:
         f" {kinds[:first_stop].count('speedj')} speedj between"
     )
     assert set(kinds[first_stop:]) == {"stopj"}
-    assert kinds[:first_stop].count("speedj") <= 2
+    late = [c for c in cmds[:first_stop] if c.kind == "speedj" and c.t >= kill_sent]
+    assert len(late) <= 2, [round(1000 * (c.t - kill_sent), 2) for c in late]
     assert cmds[first_stop].t < killed + 0.25
 
 
