@@ -356,11 +356,12 @@ def session_line(r: dict[str, Any]) -> str:
     """One actor session's rows, for the table: made (the loop's count) -> outbox -> acked."""
     if r["made"] is None:
         return f"made ? (no count), reached the outbox {r['reached_outbox']}, acked {r['acked']}"
-    made = f"{r['made']}" if r["made_exact"] else f"≥ {r['made']}"
+    at_least = "" if r["made_exact"] else "≥ "  # a running count: made and taken are bounds
+    made = f"{at_least}{r['made']}"
     return (
         f"made {made}, reached the outbox {r['reached_outbox']}, acked {r['acked']} "
         f"(+{r['stored_without_ack']} stored without an ack), lost in flight "
-        f"{r['lost_in_flight']}, taken by the kill {r['taken_by_kill']} "
+        f"{r['lost_in_flight']}, taken by the kill {at_least}{r['taken_by_kill']} "
         f"({r['taken_by_kill_in_ring']} in the ring)"
     )
 

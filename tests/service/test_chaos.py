@@ -16,7 +16,8 @@ ZERO = (
     "acked_rows_lost", "acked_chunks_not_in_audit", "rows_stored_twice", "rows_stored_not_made",
     "rows_stored_differ", "batch_digest_mismatches", "batches_skipped", "optimiser_steps_wrong",
     "crashes", "actor_held_s_at_learner_kills", "actor_held_s_at_replay_kills",
-    "rows_never_acked_lost_mid_session",
+    "rows_never_acked_lost_mid_session", "rows_reached_outbox_not_made",
+    "rows_not_sent_at_a_clean_stop", "actor_sessions_without_a_count",
 )  # fmt: skip
 # The actor never waits for a killed learner or replay server (held 0 s). Its overruns in
 # those windows are timing, which the shared test machine can disturb: `ppor bench chaos`
@@ -48,6 +49,13 @@ def test_a_kill_of_each_process_loses_no_acked_row_and_the_learner_resumes(tmp_p
     # rows never acknowledged are lost only as the tail of a killed actor session
     assert got["sessions_with_rows_lost"] <= got["kills_actor"]
     assert got["rows_never_acked_lost"] == got["rows_lost_with_a_killed_actor"]
+    # every row the loops made (their own count) is acked, stored without an ack, lost in
+    # flight by a killed session, or taken by the kill before it reached the outbox
+    assert 1 <= got["actor_sessions_killed"] <= got["kills_actor"]
+    for r in got["actor_sessions"]:
+        assert r["made_exact"] and 0 <= r["taken_by_kill_in_ring"] <= r["taken_by_kill"], r
+        parts = r["acked"] + r["stored_without_ack"] + r["lost_in_flight"] + r["taken_by_kill"]
+        assert r["made"] == parts, r
     assert got["exit_codes_at_stop"] == {"learner": 0, "replay": 0, "actor": 0}
 
     # the audit sees what it is there to see: a chunk stored twice, a lost acked chunk,
