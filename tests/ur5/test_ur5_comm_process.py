@@ -141,7 +141,9 @@ def test_commands_flow_while_the_actor_is_blocked(kind: str) -> None:
     # 125 Hz while blocked: the gaps are the emulator's and the host's jitter, not 200 ms.
     assert len(during) >= 0.7 * (end - start) / TICK
     times = [start, *(t for t, _ in during), end]
-    assert max(np.diff(times)) < 0.06
+    # A link that waited for the actor would leave one gap as long as the block (>= 0.15 s);
+    # a loaded host's stall is shorter (73 ms seen under load 7), and the bench counts those.
+    assert max(np.diff(times)) < (end - start) / 2
     print(f"{len(during)} commands in {end - start:.3f} s, max gap {max(np.diff(times)):.4f} s")
     assert all(k == "speedj" for t, k in during if t < written + TIMEOUT - 0.01)
     after = [(t, k) for t, k in cmds if t > last]
