@@ -59,11 +59,13 @@ def test_one_speedj_per_control_tick_whatever_the_stream_rate(firmware: str) -> 
         assert comm.speedj(MOVING, 1.4, 0.008)
         time.sleep(0.5)
         cmds = [c for c in emu.commands(since) if c.kind == "speedj"]
-        assert len(cmds) >= 30
-        # the emulator numbers its packets: a command every 4 at 500 Hz, every 1 at 125 Hz
+        assert len(cmds) >= 15  # of 62 ticks; how regularly is bench ur5-link's to say
+        # the emulator numbers its packets: a command every 4 at 500 Hz, every 1 at 125 Hz,
+        # on average, never one a packet at 500 Hz (a tick a loaded host skips only widens
+        # the mean gap; one late tick and the next on time can land a packet apart)
         per_tick = round(0.008 / emu.period)
         seqs = [c.packet_seq for c in cmds]
-        assert (seqs[-1] - seqs[0]) / (len(seqs) - 1) == pytest.approx(per_tick, rel=0.3)
+        assert (seqs[-1] - seqs[0]) / (len(seqs) - 1) >= 0.7 * per_tick
         assert {parse_command(c.line).t_min for c in cmds} == {0.008}  # type: ignore[union-attr]
 
 

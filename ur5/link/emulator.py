@@ -243,13 +243,18 @@ class UR5Emulator:
         log.warning("ur5 emulator fault injected: %s", what)
 
     def drop_connections(self, record: bool = True) -> None:
-        """Close every realtime connection at once (a cable pull, a controller reboot)."""
-        if record:
-            self._event("drop")
+        """Close every realtime connection at once (a cable pull, a controller reboot).
+
+        The clients are marked dead before the event is stamped, and a reader checks its
+        client after stamping what it read: so a command stamped after the drop is never
+        the old connection's (its bytes, read late, are lost as on a pulled cable)."""
         with self._clients_lock:
             clients, self._clients = self._clients, []
         for client in clients:
             client.alive = False
+        if record:
+            self._event("drop")
+        for client in clients:
             with contextlib.suppress(OSError):
                 client.sock.shutdown(socket.SHUT_RDWR)
             with contextlib.suppress(OSError):
@@ -537,7 +542,7 @@ class UR5Emulator:
             except OSError:
                 break
             now = time.monotonic()
-            if not chunk:
+            if not chunk or not client.alive:  # closed, or dropped while these bytes came
                 break
             buf += chunk
             while b"\n" in buf:
