@@ -125,18 +125,28 @@ def run_fleet(
     svc = Service(plan, batch_size)
     board = attach(svc.hub, plan.run)
     lags: dict[str, list[int]] = {a: [] for a in plan.actor_ids}
+
+    def sample() -> None:
+        snap = board.snapshot()
+        lv = learner_version(snap.rows)
+        for r in snap.rows:
+            if r.role == "actor" and r.pid in lags and r.state == LIVE:
+                lag = with_weights_lag(r, lv).values.get("weights_lag")
+                if isinstance(lag, int):
+                    lags[r.pid].append(lag)
+
     try:
         learner = svc.procs["learner"]
         while learner.poll() is None and time.monotonic() - t0 < timeout_s:
-            snap = board.snapshot()
-            lv = learner_version(snap.rows)
-            for r in snap.rows:
-                if r.role == "actor" and r.pid in lags and r.state == LIVE:
-                    lag = with_weights_lag(r, lv).values.get("weights_lag")
-                    if isinstance(lag, int):
-                        lags[r.pid].append(lag)
+            sample()
             time.sleep(0.5)
         timed_out = learner.poll() is None
+        # A short run can end before an actor's first Stats name its version: sample once
+        # more for each actor not yet seen (its lag to the learner's last weights), briefly.
+        until = time.monotonic() + 3.0
+        while not all(lags.values()) and time.monotonic() < until:
+            sample()
+            time.sleep(0.25)
     finally:
         for d in board.declarations:
             d.close()
