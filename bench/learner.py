@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.util
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -280,7 +281,7 @@ def sac_gemms(
     return gemms
 
 
-def gemm_floor(gemms: list[tuple[int, int, int]]):  # -> Callable[[], None]
+def gemm_floor(gemms: list[tuple[int, int, int]]) -> Callable[[], None]:
     """A function doing exactly these matrix products into preallocated outputs."""
     ops = [(torch.randn(m, k), torch.randn(k, n), torch.empty(m, n)) for m, k, n in gemms]
 
