@@ -2,7 +2,10 @@
 
 A peer run writes the same ``progress.csv`` columns as ``ppor train`` (the 100-episode
 average of training episodes, logged every ``log_every`` transitions), so the report treats
-both alike. SB3 comes with the ``[peers]`` extra; ``require_sb3`` refuses a peer variant in
+both alike. Its compute columns are counted, not inferred from SB3's settings: every
+``step()`` of the actor's and the critic's optimisers (PPO's one optimiser steps both), and
+the seconds spent inside SB3's ``train()``, collection left out, as ``ppor train`` counts its
+own. SB3 comes with the ``[peers]`` extra; ``require_sb3`` refuses a peer variant in
 one line without it. Peer runs do not resume: an interrupted one starts again.
 
 Run as ``python -m ppor.experiments.peers ALGO ENV STEPS SEED OUT LOG_EVERY``.
@@ -16,13 +19,49 @@ import sys
 import time
 from collections import deque
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ppor.errors import PporError
 
 PEERS = {"sb3-ppo": "ppo", "sb3-sac": "sac"}
-FIELDS = ["iteration", "steps", "episodes", "mean_return_100", "success_rate_100", "wall_s"]
+FIELDS = [
+    "iteration", "steps", "episodes", "mean_return_100", "success_rate_100", "wall_s",
+    "policy_steps", "value_steps", "learn_s",
+]  # fmt: skip
+
+
+class LearnCost:
+    """Gradient steps and learner seconds of an SB3 model, counted as they happen."""
+
+    def __init__(self, model: Any) -> None:
+        self.policy_steps = 0
+        self.value_steps = 0
+        self.learn_s = 0.0
+        policy = model.policy
+        if hasattr(policy, "actor") and hasattr(policy, "critic"):  # SAC: two optimisers
+            self._count(policy.actor.optimizer, "policy_steps")
+            self._count(policy.critic.optimizer, "value_steps")
+        else:  # PPO: one optimiser, one loss for the policy and the value function
+            self._count(policy.optimizer, "policy_steps", "value_steps")
+        train = model.train
+
+        def timed_train(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return train(*args, **kwargs)
+            finally:
+                self.learn_s += time.perf_counter() - t0
+
+        model.train = timed_train
+
+    def _count(self, optimizer: Any, *names: str) -> None:
+        def hook(*_: Any) -> None:
+            for name in names:
+                setattr(self, name, getattr(self, name) + 1)
+
+        optimizer.register_step_post_hook(hook)
 
 
 def require_sb3(variant: str) -> None:
@@ -50,6 +89,7 @@ def run_peer(algo: str, env_name: str, steps: int, seed: int, out: Path, log_eve
     env.reset(seed=seed)
     cls = {"ppo": PPO, "sac": SAC}[algo]
     model = cls("MlpPolicy", env, seed=seed, verbose=0, device="cpu")
+    cost = LearnCost(model)
     (out / "config.json").write_text(
         json.dumps(
             {"peer": f"sb3-{algo}", "env": env_name, "total_steps": steps, "seed": seed,
@@ -92,6 +132,9 @@ def run_peer(algo: str, env_name: str, steps: int, seed: int, out: Path, log_eve
                         "mean_return_100": _fmt(_mean(self.returns)),
                         "success_rate_100": _fmt(_mean(self.success)),
                         "wall_s": f"{time.perf_counter() - self.t0:.3f}",
+                        "policy_steps": cost.policy_steps,
+                        "value_steps": cost.value_steps,
+                        "learn_s": f"{cost.learn_s:.3f}",
                     }
                 )
                 self.fh.flush()

@@ -72,7 +72,7 @@ def curve_steps_to(curve: np.ndarray, grid: np.ndarray, threshold: float) -> flo
 def compute_cost(rows: list[dict[str, float]]) -> dict[str, float]:
     """What a run's learning cost, from its last row: gradient steps of the policy and of the
     value function per transition, and the learner's seconds per 1000 transitions (NaN for
-    a run that does not log them, such as a peer's)."""
+    a run that does not log them, such as a peer run from before they were counted)."""
     nan = float("nan")
     if not rows:
         return {"policy_steps_per_transition": nan, "value_steps_per_transition": nan,

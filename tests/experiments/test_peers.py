@@ -42,6 +42,24 @@ def test_a_peer_logs_its_last_transition_too(tmp_path) -> None:
     assert [r["steps"] for r in read_progress(tmp_path / "sac")] == [400, 500]
 
 
+def test_a_peer_counts_its_gradient_steps_and_learner_seconds(tmp_path) -> None:
+    """SAC's defaults (100 random steps first, then one update of the actor and of the
+    critics per transition) show in the counted columns, and the report turns them into
+    the compute table's figures."""
+    from ppor.experiments.report import compute_cost
+
+    run_peer("sac", "ur5-sim", 500, 0, tmp_path / "sac", 250)
+    rows = read_progress(tmp_path / "sac")
+    first, last = rows[0], rows[-1]
+    assert last["policy_steps"] == last["value_steps"]
+    assert abs(last["policy_steps"] - (500 - 100)) <= 1, last["policy_steps"]
+    assert first["policy_steps"] < last["policy_steps"]
+    assert 0.0 < first["learn_s"] < last["learn_s"] < last["wall_s"]
+    cost = compute_cost(rows)
+    assert abs(cost["policy_steps_per_transition"] - 0.8) < 0.01
+    assert cost["learn_s_per_1000"] == 1000.0 * last["learn_s"] / 500
+
+
 def test_sb3_variants_are_refused_in_one_line_without_the_extra(tmp_path) -> None:
     # A stand-in package that fails to import, as SB3 does when it is not installed.
     fake = tmp_path / "site" / "stable_baselines3"
