@@ -259,6 +259,8 @@ def run_link(steps: int, seed: int = 0, firmware: str | tuple[int, ...] = "3.5")
     out["emulator_packet_gap_max_ms"] = emulator["packet_gaps"]["max_ms"]
     out["emulator_pstops"] = emulator["pstop_reasons"]
     out["emulator_late_ticks"] = emulator["late_ticks"]
+    # the link's own promise: each command within this long of the packet it answers
+    out["link_response_ms"] = emulator["response_ms"]
     out["pass"] = out["pass"] and not emulator["pstop_reasons"]
     return out
 
@@ -321,4 +323,12 @@ def render(result: dict[str, Any], as_json: bool) -> None:
         for row in [*r["kinds"], {**r["total"], "kind": "all", "pass": r["pass"]}]:
             table.add_row(path, row["kind"], *_cells(row))
     Console(width=170).print(table)
+    link = result["paths"].get("link")
+    if link is not None:
+        resp = link["link_response_ms"]
+        print(
+            f"link: each command after the packet it answers, p50 {resp['p50']:.2f} ms, "
+            f"p99 {resp['p99']:.2f} ms, max {resp['max']:.2f} ms; the emulator's longest "
+            f"packet gap {link['emulator_packet_gap_max_ms']:.1f} ms"
+        )
     print("pass" if result["pass"] else "FAIL")

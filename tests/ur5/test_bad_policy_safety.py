@@ -137,6 +137,32 @@ def test_a_gap_while_the_arms_own_clock_is_late_is_kept_apart() -> None:
     assert speed["tick_interval_max_s"] == pytest.approx(0.108)
 
 
+def test_a_gap_after_a_late_packet_is_kept_apart_though_the_ticks_were_on_time() -> None:
+    """The emulator stamps a tick before computing it; on a loaded host its packet has left
+    5-6 ms after the stamp, so the link's answer came late with it. The gap is the arm's
+    when a packet left over 12 ms after the one before, and ours when the packets were on
+    time (the same gap, the same ticks)."""
+
+    def gap_after(sent: list[float]) -> dict:
+        arm, monitor = SimulatedArm(), SafetyMonitor(gap_limit_s=0.016)
+        qd = [0.0, 0.1, 0.0, 0.0, 0.0, 0.0]
+        arm.speedj(qd, 1.4, 0.008)
+        monitor.command("speedj", 0.0005, qd)
+        for tick, out in zip((0.0, 0.008, 0.016), sent, strict=True):
+            monitor.observe(arm.tick(), tick)  # every tick stamped on time
+            monitor.sent(out)
+        monitor.command("speedj", 0.0177, qd)  # 17.2 ms after the last command
+        return monitor.take()["speed"]
+
+    late = gap_after([0.0003, 0.0137, 0.0175])  # the 8 ms tick's packet left 13.4 ms after
+    assert late["starved_over_limit"] == 0 and late["starved_late_over_limit"] == 1
+    assert late["starved_late_max_s"] == pytest.approx(0.0172)
+    assert late["packet_interval_max_s"] == pytest.approx(0.0134)
+    on_time = gap_after([0.0003, 0.0083, 0.0163])  # the link let a packet go unanswered
+    assert on_time["starved_over_limit"] == 1 and on_time["starved_late_over_limit"] == 0
+    assert on_time["starved_max_s"] == pytest.approx(0.0172)
+
+
 def test_a_fault_the_emulator_caused_by_stalling_is_counted_apart() -> None:
     """A stale stream is a fault the link must answer; when the emulator's own packets
     stopped (its process stalled), the bench books it to the emulator, not to the link."""
@@ -182,3 +208,29 @@ def test_the_sim_paths_fault_count_can_be_non_zero() -> None:
         env.step(np.array([1.0, 0.0], dtype=np.float32))
     assert env.unwrapped.protective_stops >= 1
     assert any("joint 1" in r for r in arm.pstop_reasons)
+
+
+def test_a_command_is_stamped_when_it_reached_the_socket_not_when_it_was_read() -> None:
+    """The emulator's reader can wake late on a loaded host (10 ms was seen after a command
+    the link sent on time); the kernel's stamp says when the command arrived."""
+    import socket
+    import time
+
+    from ppor.ur5.link.emulator import _SO_TIMESTAMPNS, _STAMP_SPACE, arrival_time
+
+    server = socket.create_server(("127.0.0.1", 0))
+    sender = socket.create_connection(server.getsockname())
+    reader, _ = server.accept()
+    try:
+        reader.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        sender.sendall(b"stopj(2.0)\n")
+        sent = time.monotonic()
+        time.sleep(0.05)  # the reader wakes 50 ms late
+        _, ancdata, _, _ = reader.recvmsg(4096, _STAMP_SPACE)
+        now = time.monotonic()
+        arrived = arrival_time(ancdata, now)
+        assert sent - 0.005 < arrived < sent + 0.005 < now - 0.04
+        assert arrival_time([], now) == now  # no stamp from the kernel: the read time
+    finally:
+        for s in (sender, reader, server):
+            s.close()

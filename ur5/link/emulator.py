@@ -95,11 +95,32 @@ class EmulatorConfig:
 class ReceivedCommand:
     """One URScript line as the emulator received it (``kind`` 'other' if not understood)."""
 
-    t: float  # monotonic receive time
+    t: float  # monotonic time it reached this host's socket (the kernel's stamp)
     kind: str
     line: str
     accepted: bool
     packet_seq: int  # sequence number of the last packet sent before it arrived
+
+
+# Linux's SO_TIMESTAMPNS (Python does not name it): the kernel stamps each received segment
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
+_STAMP_SPACE = socket.CMSG_SPACE(16)  # one struct timespec
+
+
+def arrival_time(ancdata: list[tuple[int, int, bytes]], now: float) -> float:
+    """When a received command reached the socket, on the monotonic clock.
+
+    The reader stamps what the kernel stamped on arrival (CLOCK_REALTIME, moved to the
+    monotonic clock by their offset now), not when it woke to read it: on a loaded host the
+    emulator's reader has woken 10 ms after a command the link sent on time, which a real
+    controller, reading on its own machine, never does. ``now`` where the kernel gave none.
+    """
+    for level, kind, data in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= 16:
+            sec, nsec = int.from_bytes(data[:8], "little"), int.from_bytes(data[8:16], "little")
+            offset = time.time_ns() - time.monotonic_ns()
+            return min(now, (sec * 1_000_000_000 + nsec - offset) / 1e9)
+    return now
 
 
 @dataclass
@@ -534,9 +555,11 @@ class UR5Emulator:
         buf = b""
         sock = client.sock
         sock.settimeout(0.5)  # also bounds the tick thread's sendall to a stuck client
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
         while client.alive and not self._stop.is_set():
             try:
-                chunk = sock.recv(65536)
+                chunk, ancdata, _, _ = sock.recvmsg(65536, _STAMP_SPACE)
             except TimeoutError:
                 continue
             except OSError:
@@ -544,10 +567,11 @@ class UR5Emulator:
             now = time.monotonic()
             if not chunk or not client.alive:  # closed, or dropped while these bytes came
                 break
+            arrived = arrival_time(ancdata, now)
             buf += chunk
             while b"\n" in buf:
                 raw, _, buf = buf.partition(b"\n")
-                self._execute(raw.decode("ascii", "replace").strip(), now)
+                self._execute(raw.decode("ascii", "replace").strip(), arrived)
         client.alive = False
         with self._clients_lock:
             if client in self._clients:
@@ -586,10 +610,22 @@ class UR5Emulator:
                         self.arm.movej(cmd.q, cmd.a, cmd.v, cmd.t)
                         self._speed_active = False
                         self.monitor.command(kind, now)
-        record = ReceivedCommand(now, kind, line, accepted, self._packet_seq)
+        with self._arm_lock:
+            seq = self._seq_at(now)
+        record = ReceivedCommand(now, kind, line, accepted, seq)
         with self._commands_cv:
             self._commands.append(record)
             self._commands_cv.notify_all()
+
+    def _seq_at(self, t: float) -> int:
+        """The last packet sent at or before ``t`` (a command can be read after newer ones
+        left); under ``_arm_lock``, which the packet log is appended under."""
+        seq = self._packet_seq
+        for logged, sent_at, _ in reversed(self._packet_log):
+            if sent_at <= t:
+                return logged
+            seq = logged - 1
+        return seq
 
     def _pstop_locked(self, reason: str) -> None:
         if self.arm.state().safety_mode == SafetyMode.PROTECTIVE_STOP:
@@ -733,7 +769,9 @@ class UR5Emulator:
             # Logged before sending: a fast client may react before sendall returns.
             self._packet_seq += 1
             sent_at = time.monotonic()
-            self._packet_log.append((self._packet_seq, sent_at, mode))
+            with self._arm_lock:  # the monitor's clock of the arm is when its state left
+                self._packet_log.append((self._packet_seq, sent_at, mode))
+                self.monitor.sent(sent_at)
             if marked:
                 self._malformed_sent.append(sent_at)
             for client in clients:

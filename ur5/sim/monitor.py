@@ -8,7 +8,11 @@ box, the fastest joint (``qd_actual``, and the controller's ``qd_target``) again
 it, which is what starves a controller (a CB3 protective-stops; the emulator models it).
 A gap during which the arm's own clock was late (a tick over 12 ms after the one before:
 the emulator's process stalled, so it sent no state to answer) is kept apart: that is the
-host's, and no real controller pauses so.
+host's, and no real controller pauses so. So is a gap during which a state packet left
+late (over 12 ms after the one before, :meth:`SafetyMonitor.sent`): the emulator stamps a
+tick before it computes the arm's physics and builds the packet, and on a loaded host that
+work alone has taken 5-6 ms, so a tick stamped on time can still reach the link late, and
+the command answering it with it.
 
 Figures are kept per phase, by the last command: ``speed`` (speedj and stopj: the policy's
 actions after the safety layer, and the stops) and ``movej`` (the reset move, which by
@@ -51,6 +55,7 @@ class PhaseFigures:
     starved_late_max_s: float = 0.0
     starved_late_over_limit: int = 0
     tick_interval_max_s: float = 0.0
+    packet_interval_max_s: float = 0.0  # between state packets leaving (0: none reported)
 
 
 class SafetyMonitor:
@@ -71,6 +76,7 @@ class SafetyMonitor:
         self._counted = False  # this gap was already counted over the limit
         self.late_tick_s = late_tick_s
         self._last_tick: float | None = None
+        self._last_sent: float | None = None
         self._late = False  # a late tick since the last command
         self.figures = {p: PhaseFigures() for p in PHASES}
 
@@ -108,6 +114,20 @@ class SafetyMonitor:
             f.target_speed_ratio = ratio
         if self._driving and self._last_cmd is not None and state.safety_mode in _MOVING:
             self._gap(f, t - self._last_cmd)  # a gap still open: no command came at all
+
+    def sent(self, t: float) -> None:
+        """A state packet left for the link at time ``t``: the tick the link can answer.
+
+        A packet over ``late_tick_s`` after the one before is the arm's own lateness, as a
+        late tick is: the command answering it cannot come sooner."""
+        if self._last_sent is not None:
+            interval = t - self._last_sent
+            f = self.figures[self._phase]
+            if interval > f.packet_interval_max_s:
+                f.packet_interval_max_s = interval
+            if interval > self.late_tick_s:
+                self._late = True
+        self._last_sent = t
 
     def _gap(self, f: PhaseFigures, gap: float) -> None:
         if self._late:
