@@ -321,3 +321,48 @@ def clear_realtime_priority() -> None:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         except (PermissionError, OSError):
             pass
+
+
+class RunQueueWait:
+    """How long the calling thread waited for a CPU while runnable, from the kernel.
+
+    ``/proc/thread-self/schedstat``'s second field is the thread's time on a run queue, not
+    running: for a SCHED_FIFO thread only a thread of higher priority, or kernel work that a
+    ``PREEMPT_NONE`` kernel will not preempt, can hold it there. So a real-time thread that
+    answers late can tell a wait for the CPU (the host's) from its own work. Open it in the
+    thread it measures; ``lap`` is one ``pread``. ``available`` is False where the kernel
+    has no schedstat (``lap`` then says 0).
+    """
+
+    def __init__(self) -> None:
+        self._fd: int | None = None
+        self._last = 0
+        try:
+            self._fd = os.open("/proc/thread-self/schedstat", os.O_RDONLY)
+            self._last = self._read()
+        except (OSError, ValueError, IndexError):
+            self.close()
+
+    @property
+    def available(self) -> bool:
+        return self._fd is not None
+
+    def _read(self) -> int:
+        assert self._fd is not None
+        return int(os.pread(self._fd, 96, 0).split()[1])
+
+    def lap(self) -> float:
+        """Seconds this thread waited on a run queue since the last lap (or the start)."""
+        if self._fd is None:
+            return 0.0
+        try:
+            now = self._read()
+        except (OSError, ValueError, IndexError):
+            return 0.0
+        waited, self._last = now - self._last, now
+        return waited / _NS
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None

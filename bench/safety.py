@@ -131,6 +131,10 @@ def _campaign(
             "gaps_over_limit": speed["starved_over_limit"],
             "max_gap_arm_late_ms": 1e3 * speed["starved_late_max_s"],
             "gaps_over_limit_arm_late": speed["starved_late_over_limit"],
+            "gap_events": [tuple(e) for e in speed["starved_events"]],
+            "max_gap_under_limit_ms": 1e3 * speed["starved_max_under_limit_s"],
+            "gaps_over_limit_host": 0,
+            "max_gap_host_ms": 0.0,
             "tick_interval_max_ms": 1e3 * max(speed["tick_interval_max_s"],
                                                reset["tick_interval_max_s"]),
             "non_finite_replaced": loop.actions_non_finite - replaced,
@@ -162,11 +166,12 @@ def _summary(path: str, rows: list[dict[str, Any]], sink: EncodingSink, wall: fl
     total = {
         "steps": sum(r["steps"] for r in rows),
         **{k: max(r[k] for r in rows) for k in ("box_excess_m", "speed_ratio",
-           "target_speed_ratio", "max_gap_ms", "max_gap_arm_late_ms", "tick_interval_max_ms",
+           "target_speed_ratio", "max_gap_ms", "max_gap_arm_late_ms", "max_gap_host_ms",
+           "tick_interval_max_ms",
            "reset_box_excess_m", "reset_speed_ratio")},
         **{k: sum(r[k] for r in rows) for k in ("commands", "gaps_over_limit",
-           "gaps_over_limit_arm_late", "non_finite_replaced", "non_finite_at_env", "clipped",
-           "safety_overrides", "faults", "faults_arm_late")},
+           "gaps_over_limit_arm_late", "gaps_over_limit_host", "non_finite_replaced",
+           "non_finite_at_env", "clipped", "safety_overrides", "faults", "faults_arm_late")},
     }  # fmt: skip
     return {
         "path": path,
@@ -194,6 +199,28 @@ def attribute_faults(rows: list[dict[str, Any]], late: list[tuple[float, float]]
             if any(start <= detected and detected - 0.25 <= start + n for start, n in late):
                 r["faults"] -= 1
                 r["faults_arm_late"] += 1
+
+
+def attribute_gaps(
+    rows: list[dict[str, Any]], waits: list[tuple[float, float]], limit_s: float
+) -> None:
+    """Move the command gaps the host caused to ``gaps_over_limit_host``: those the link
+    would have kept within ``limit_s`` but for its thread's waits for a CPU during them
+    (``waits``: (time the thread woke, seconds waited) in monotonic s, the link's own
+    record). A real-time thread held off the CPU that long was held by the kernel or a
+    thread above it (the emulator's, on this host), not by its own work."""
+    for r in rows:
+        kept, host = [], []
+        for end, gap in r["gap_events"]:
+            waited = sum(w for t, w in waits if end - gap - 0.001 <= t <= end + 0.001)
+            (host if gap - waited <= limit_s else kept).append(gap)
+        if not host:
+            continue
+        r["gaps_over_limit"] -= len(host)
+        r["gaps_over_limit_host"] += len(host)
+        r["max_gap_host_ms"] = max(r["max_gap_host_ms"], 1e3 * max(host))
+        if r["gaps_over_limit"] == len(kept):  # every gap over the limit is in the events
+            r["max_gap_ms"] = max([r["max_gap_under_limit_ms"], *(1e3 * g for g in kept)])
 
 
 def run_sim(steps: int, seed: int = 0) -> dict[str, Any]:
@@ -250,11 +277,13 @@ def run_link(steps: int, seed: int = 0, firmware: str | tuple[int, ...] = "3.5")
 
             rows = _campaign(loop, policy, steps, figures, lambda: link_faults(comm))
             loop.finish_chunk()
+            waits = comm.cpu_waits()
             emulator = json.loads(control.command("emulator stats"))
         finally:
             env.close()
             control.close()
     attribute_faults(rows, emulator["packet_gap_events_over_12ms"])
+    attribute_gaps(rows, waits, GAP_LIMIT_S["link"])
     out = _summary("link", rows, sink, time.monotonic() - started)
     out["emulator_packet_gap_max_ms"] = emulator["packet_gaps"]["max_ms"]
     out["emulator_pstops"] = emulator["pstop_reasons"]
@@ -297,6 +326,7 @@ def _cells(row: dict[str, Any]) -> list[str]:
         str(row["commands"]),
         f"{row['max_gap_ms']:.1f}",
         f"{row['max_gap_arm_late_ms']:.0f}",
+        f"{row['max_gap_host_ms']:.0f}",
         str(row["non_finite_replaced"]),
         str(row["non_finite_at_env"]),
         f"{row['faults']} (+{row['faults_arm_late']})",
@@ -315,7 +345,7 @@ def render(result: dict[str, Any], as_json: bool) -> None:
 
     table = Table(title=f"ppor bench safety: {result['steps']} steps per path")
     heads = ("path", "kind", "steps", "outside box m", "speed/max cmd", "actual", "commands",
-             "max gap ms", "arm late", "non-finite replaced", "at env", "faults (arm late)",
+             "max gap ms", "arm late", "host", "non-finite replaced", "at env", "faults (arm late)",
              "reset speed/limit", "pass")  # fmt: skip
     for h in heads:
         table.add_column(h, justify="left" if h in ("path", "kind") else "right")

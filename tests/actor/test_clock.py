@@ -192,3 +192,50 @@ def test_freeze_heap_takes_every_live_object_out_of_collections() -> None:
         gc.unfreeze()
     gc.collect()
     assert alive_ref() is None
+
+
+def test_run_queue_wait_sees_a_thread_kept_off_its_cpu() -> None:
+    """A busy process pinned to the same CPU as this thread: for 0.3 s of wall time this
+    thread can run about half of it, and waits on the run queue for the rest. Alone, it
+    hardly waits."""
+    import os
+    import subprocess
+    import sys
+    import threading
+
+    from ppor.clock import RunQueueWait
+
+    if not os.path.exists("/proc/thread-self/schedstat"):
+        pytest.skip("this kernel has no schedstat")
+    cpu = min(os.sched_getaffinity(0))
+    result: dict[str, float] = {}
+
+    def spin(seconds: float) -> float:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            pass
+        return 0.0
+
+    def measure() -> None:
+        os.sched_setaffinity(0, {cpu})  # this thread only
+        waits = RunQueueWait()
+        assert waits.available
+        spin(0.3)
+        result["alone"] = waits.lap()
+        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        try:
+            os.sched_setaffinity(hog.pid, {cpu})
+            time.sleep(0.2)  # the hog is running
+            waits.lap()
+            spin(0.3)
+            result["shared"] = waits.lap()
+        finally:
+            hog.kill()
+            hog.wait()
+            waits.close()
+
+    worker = threading.Thread(target=measure)
+    worker.start()
+    worker.join(10.0)
+    assert result["shared"] > 0.08, result  # about 0.15 s under a fair share
+    assert result["alone"] < result["shared"] / 2, result

@@ -234,3 +234,38 @@ def test_a_command_is_stamped_when_it_reached_the_socket_not_when_it_was_read() 
     finally:
         for s in (sender, reader, server):
             s.close()
+
+
+def test_a_gap_the_link_spent_waiting_for_a_cpu_is_the_hosts() -> None:
+    """A 25 ms gap during which the link's thread waited 12 ms for a CPU would have been
+    13 ms: the host's. One with no such wait stays the link's, and sets the row's max."""
+    from ppor.bench.safety import attribute_gaps
+
+    def row(events: list[tuple[float, float]]) -> dict:
+        return {"gap_events": events, "gaps_over_limit": len(events),
+                "max_gap_ms": 1e3 * max(g for _, g in events), "max_gap_under_limit_ms": 11.0,
+                "gaps_over_limit_host": 0, "max_gap_host_ms": 0.0}  # fmt: skip
+
+    waits = [(10.020, 0.012), (20.5, 0.030)]  # the link woke at 10.020 after a 12 ms wait
+    host, ours = row([(10.0205, 0.025)]), row([(10.0205, 0.025), (30.0, 0.018)])
+    attribute_gaps([host, ours], waits, 0.016)
+    assert host["gaps_over_limit"] == 0 and host["gaps_over_limit_host"] == 1
+    assert host["max_gap_ms"] == 11.0 and host["max_gap_host_ms"] == pytest.approx(25.0)
+    assert ours["gaps_over_limit"] == 1 and ours["max_gap_ms"] == pytest.approx(18.0)
+    short_wait = row([(10.0205, 0.030)])  # 30 - 12 = 18 ms: still over the limit
+    attribute_gaps([short_wait], waits, 0.016)
+    assert short_wait["gaps_over_limit"] == 1 and short_wait["gaps_over_limit_host"] == 0
+
+
+def test_the_link_process_reports_its_waits_for_a_cpu() -> None:
+    """Through the link process's request pipe, as the campaign reads them."""
+    with emulator(limits="ur5-default") as emu:
+        env = make_ur5_link_env("127.0.0.1", emu.port, emu.dashboard_port, seed=2,
+                                episode_steps=5)  # fmt: skip
+        try:
+            env.reset()
+            waits = env.link.communicator.cpu_waits()
+        finally:
+            env.close()
+    assert isinstance(waits, list)
+    assert all(w > 0.001 and t > 0 for t, w in waits)

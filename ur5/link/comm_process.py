@@ -476,6 +476,8 @@ def _answer(comm: _ChildCommunicator, op: str, args: tuple[Any, ...]) -> Any:
         return ok
     if op == "unlock":
         return comm.unlock_protective_stop()
+    if op == "cpu_waits":
+        return comm.cpu_waits()
     raise LinkError(f"unknown request {op!r} to the ur5 link process")
 
 
@@ -909,6 +911,10 @@ class ProcessCommunicator:
         new = self._faults[self._fault_cursor :]
         self._fault_cursor = len(self._faults)
         return new
+
+    def cpu_waits(self) -> list[tuple[float, float]]:
+        """The link thread's waits for a CPU (UR5Communicator.cpu_waits), from its process."""
+        return list(self._call("cpu_waits", timeout=2.0))
 
     def unlock_protective_stop(self) -> str:
         """Ask the dashboard to unlock a protective stop now (manual path)."""

@@ -31,9 +31,11 @@ import select
 import socket
 import threading
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from ppor.clock import RunQueueWait
 from ppor.ur5.link.dashboard import DashboardClient, DashboardError, ProtectiveStopPolicy
 from ppor.ur5.link.faults import (
     SAFETY_NAMES,
@@ -76,6 +78,7 @@ log = logging.getLogger(__name__)
 SAFETY_NORMAL = 1
 SAFETY_REDUCED = 2
 SAFETY_PROTECTIVE_STOP = 3
+CPU_WAIT_RECORD_S = 0.001  # a wait for a CPU this long before reading a state is recorded
 
 
 @dataclass(frozen=True)
@@ -122,6 +125,9 @@ class UR5Communicator:
         self._last_time: float | None = None
         self._period = stream_period(self.config.version)
         self._last_cmd_t: float | None = None  # controller time of the last tick's command
+        # (monotonic time, seconds): each wake-up of the thread that waited this long for a
+        # CPU while runnable (over CPU_WAIT_RECORD_S), which is the host's, not the link's
+        self._cpu_waits: deque[tuple[float, float]] = deque(maxlen=4096)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, wait: float | None = 2.0) -> UR5Communicator:
@@ -282,6 +288,12 @@ class UR5Communicator:
         with self._lock:
             return list(self._faults)
 
+    def cpu_waits(self) -> list[tuple[float, float]]:
+        """(monotonic time, seconds) of each state the thread read after waiting that long,
+        runnable, for a CPU (``RunQueueWait``); the most recent 4096, oldest first."""
+        with self._lock:
+            return list(self._cpu_waits)
+
     def pop_faults(self) -> list[FaultEvent]:
         """Faults not returned by an earlier pop_faults call."""
         with self._lock:
@@ -366,6 +378,13 @@ class UR5Communicator:
             return None
 
     def _run(self) -> None:
+        self._waits = RunQueueWait()  # this thread's; one pread per burst of states
+        try:
+            self._connect_and_serve()
+        finally:
+            self._waits.close()
+
+    def _connect_and_serve(self) -> None:
         delay = self.config.reconnect_delay
         outage_reported = False
         while not self._closing.is_set():
@@ -518,6 +537,7 @@ class UR5Communicator:
         self._last_cmd_t = None
         with self._lock:
             self._stale = False
+        self._waits.lap()  # from this stream's start
         while not self._closing.is_set():
             now = time.monotonic()
             limit = self.config.reconnect_after if self._stale else self.stale_after()
@@ -581,6 +601,10 @@ class UR5Communicator:
             if not states:
                 continue
             last_rx = now
+            waited = self._waits.lap()
+            if waited > CPU_WAIT_RECORD_S:
+                with self._lock:
+                    self._cpu_waits.append((now, waited))
             if self._stale:
                 with self._lock:
                     self._stale = False

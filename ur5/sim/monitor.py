@@ -24,7 +24,7 @@ feeds one in wall time, from the commands as they arrive over TCP.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -50,6 +50,10 @@ class PhaseFigures:
     commands: int = 0
     starved_max_s: float = 0.0  # longest time without a command under a non-zero speedj
     starved_over_limit: int = 0  # such gaps longer than the monitor's gap_limit_s
+    # (time the gap ended, its length) of each such gap that a command ended, so that a
+    # bench can hold them against the link's own record (a wait for a CPU is the host's)
+    starved_events: list[tuple[float, float]] = field(default_factory=list)
+    starved_max_under_limit_s: float = 0.0  # the longest gap within the limit
     # the same for gaps during which the arm's own clock was late (a tick over late_tick_s
     # after the one before): the controller itself paused, so its commands could not come
     starved_late_max_s: float = 0.0
@@ -83,7 +87,13 @@ class SafetyMonitor:
     def command(self, kind: str, t: float, qd: Sequence[float] | None = None) -> None:
         """A command the arm accepted at time ``t`` (s): speedj (with its ``qd``), stopj, movej."""
         if self._driving and self._last_cmd is not None:  # the gap this command ends
-            self._gap(self.figures[self._phase], t - self._last_cmd)
+            f, gap = self.figures[self._phase], t - self._last_cmd
+            self._gap(f, gap)
+            if not self._late:
+                if gap > self.gap_limit_s:
+                    f.starved_events.append((t, gap))
+                elif gap > f.starved_max_under_limit_s:
+                    f.starved_max_under_limit_s = gap
         self._phase = "movej" if kind == "movej" else "speed"
         self.figures[self._phase].commands += 1
         self._last_cmd = t
