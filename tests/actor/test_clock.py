@@ -195,9 +195,10 @@ def test_freeze_heap_takes_every_live_object_out_of_collections() -> None:
 
 
 def test_run_queue_wait_sees_a_thread_kept_off_its_cpu() -> None:
-    """A busy process pinned to the same CPU as this thread: for 0.3 s of wall time this
-    thread can run about half of it, and waits on the run queue for the rest. Alone, it
-    hardly waits."""
+    """A busy process pinned to the same CPU as this spinning thread: for 0.3 s of wall time
+    the thread runs about half of it and waits on the run queue for the rest. A thread that
+    never sleeps is either running or waiting, so its CPU time and its wait add up to the
+    wall time, however loaded the machine is."""
     import os
     import subprocess
     import sys
@@ -210,25 +211,21 @@ def test_run_queue_wait_sees_a_thread_kept_off_its_cpu() -> None:
     cpu = min(os.sched_getaffinity(0))
     result: dict[str, float] = {}
 
-    def spin(seconds: float) -> float:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            pass
-        return 0.0
-
     def measure() -> None:
         os.sched_setaffinity(0, {cpu})  # this thread only
         waits = RunQueueWait()
         assert waits.available
-        spin(0.3)
-        result["alone"] = waits.lap()
         hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
         try:
             os.sched_setaffinity(hog.pid, {cpu})
             time.sleep(0.2)  # the hog is running
             waits.lap()
-            spin(0.3)
-            result["shared"] = waits.lap()
+            cpu0, wall0 = time.thread_time(), time.monotonic()
+            while time.monotonic() < wall0 + 0.3:
+                pass
+            result["wait"] = waits.lap()
+            result["cpu"] = time.thread_time() - cpu0
+            result["wall"] = time.monotonic() - wall0
         finally:
             hog.kill()
             hog.wait()
@@ -237,5 +234,5 @@ def test_run_queue_wait_sees_a_thread_kept_off_its_cpu() -> None:
     worker = threading.Thread(target=measure)
     worker.start()
     worker.join(10.0)
-    assert result["shared"] > 0.08, result  # about 0.15 s under a fair share
-    assert result["alone"] < result["shared"] / 2, result
+    assert result["wait"] > 0.08, result  # about 0.15 s under a fair share
+    assert abs(result["wait"] + result["cpu"] - result["wall"]) < 0.1 * result["wall"], result
