@@ -205,10 +205,10 @@ def attribute_gaps(
     rows: list[dict[str, Any]], waits: list[tuple[float, float]], limit_s: float
 ) -> None:
     """Move the command gaps the host caused to ``gaps_over_limit_host``: those the link
-    would have kept within ``limit_s`` but for its thread's waits for a CPU during them
-    (``waits``: (time the thread woke, seconds waited) in monotonic s, the link's own
-    record). A real-time thread held off the CPU that long was held by the kernel or a
-    thread above it (the emulator's, on this host), not by its own work."""
+    would have kept within ``limit_s`` but for the host's hold-ups of its thread during them
+    (``waits``: (time the thread read the state, seconds held up) in monotonic s, the link's
+    own record, ``host_waits``: kept off a CPU, or woken late for a state that had arrived).
+    Neither is the link's own work."""
     for r in rows:
         kept, host = [], []
         for end, gap in r["gap_events"]:
@@ -277,7 +277,7 @@ def run_link(steps: int, seed: int = 0, firmware: str | tuple[int, ...] = "3.5")
 
             rows = _campaign(loop, policy, steps, figures, lambda: link_faults(comm))
             loop.finish_chunk()
-            waits = comm.cpu_waits()
+            waits = comm.host_waits()
             emulator = json.loads(control.command("emulator stats"))
         finally:
             env.close()

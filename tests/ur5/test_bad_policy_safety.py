@@ -216,17 +216,17 @@ def test_a_command_is_stamped_when_it_reached_the_socket_not_when_it_was_read() 
     import socket
     import time
 
-    from ppor.ur5.link.emulator import _SO_TIMESTAMPNS, _STAMP_SPACE, arrival_time
+    from ppor.ur5.link.arrival import STAMP_SPACE, arrival_time, stamp_arrivals
 
     server = socket.create_server(("127.0.0.1", 0))
     sender = socket.create_connection(server.getsockname())
     reader, _ = server.accept()
     try:
-        reader.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        assert stamp_arrivals(reader)
         sender.sendall(b"stopj(2.0)\n")
         sent = time.monotonic()
         time.sleep(0.05)  # the reader wakes 50 ms late
-        _, ancdata, _, _ = reader.recvmsg(4096, _STAMP_SPACE)
+        _, ancdata, _, _ = reader.recvmsg(4096, STAMP_SPACE)
         now = time.monotonic()
         arrived = arrival_time(ancdata, now)
         assert sent - 0.005 < arrived < sent + 0.005 < now - 0.04
@@ -257,14 +257,14 @@ def test_a_gap_the_link_spent_waiting_for_a_cpu_is_the_hosts() -> None:
     assert short_wait["gaps_over_limit"] == 1 and short_wait["gaps_over_limit_host"] == 0
 
 
-def test_the_link_process_reports_its_waits_for_a_cpu() -> None:
+def test_the_link_process_reports_its_hold_ups_by_the_host() -> None:
     """Through the link process's request pipe, as the campaign reads them."""
     with emulator(limits="ur5-default") as emu:
         env = make_ur5_link_env("127.0.0.1", emu.port, emu.dashboard_port, seed=2,
                                 episode_steps=5)  # fmt: skip
         try:
             env.reset()
-            waits = env.link.communicator.cpu_waits()
+            waits = env.link.communicator.host_waits()
         finally:
             env.close()
     assert isinstance(waits, list)

@@ -476,8 +476,8 @@ def _answer(comm: _ChildCommunicator, op: str, args: tuple[Any, ...]) -> Any:
         return ok
     if op == "unlock":
         return comm.unlock_protective_stop()
-    if op == "cpu_waits":
-        return comm.cpu_waits()
+    if op == "host_waits":
+        return comm.host_waits()
     raise LinkError(f"unknown request {op!r} to the ur5 link process")
 
 
@@ -912,9 +912,9 @@ class ProcessCommunicator:
         self._fault_cursor = len(self._faults)
         return new
 
-    def cpu_waits(self) -> list[tuple[float, float]]:
-        """The link thread's waits for a CPU (UR5Communicator.cpu_waits), from its process."""
-        return list(self._call("cpu_waits", timeout=2.0))
+    def host_waits(self) -> list[tuple[float, float]]:
+        """The link thread's hold-ups by the host (UR5Communicator.host_waits), from its process."""
+        return list(self._call("host_waits", timeout=2.0))
 
     def unlock_protective_stop(self) -> str:
         """Ask the dashboard to unlock a protective stop now (manual path)."""

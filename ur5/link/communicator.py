@@ -36,6 +36,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from ppor.clock import RunQueueWait
+from ppor.ur5.link.arrival import STAMP_SPACE, arrival_time, stamp_arrivals
 from ppor.ur5.link.dashboard import DashboardClient, DashboardError, ProtectiveStopPolicy
 from ppor.ur5.link.faults import (
     SAFETY_NAMES,
@@ -78,7 +79,7 @@ log = logging.getLogger(__name__)
 SAFETY_NORMAL = 1
 SAFETY_REDUCED = 2
 SAFETY_PROTECTIVE_STOP = 3
-CPU_WAIT_RECORD_S = 0.001  # a wait for a CPU this long before reading a state is recorded
+HOST_WAIT_RECORD_S = 0.001  # a hold-up by the host this long before reading a state is kept
 
 
 @dataclass(frozen=True)
@@ -125,9 +126,9 @@ class UR5Communicator:
         self._last_time: float | None = None
         self._period = stream_period(self.config.version)
         self._last_cmd_t: float | None = None  # controller time of the last tick's command
-        # (monotonic time, seconds): each wake-up of the thread that waited this long for a
-        # CPU while runnable (over CPU_WAIT_RECORD_S), which is the host's, not the link's
-        self._cpu_waits: deque[tuple[float, float]] = deque(maxlen=4096)
+        # (monotonic time, seconds): each state the thread read after the host held it up
+        # that long (over HOST_WAIT_RECORD_S), which is the host's time, not the link's
+        self._host_waits: deque[tuple[float, float]] = deque(maxlen=4096)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, wait: float | None = 2.0) -> UR5Communicator:
@@ -288,11 +289,17 @@ class UR5Communicator:
         with self._lock:
             return list(self._faults)
 
-    def cpu_waits(self) -> list[tuple[float, float]]:
-        """(monotonic time, seconds) of each state the thread read after waiting that long,
-        runnable, for a CPU (``RunQueueWait``); the most recent 4096, oldest first."""
+    def host_waits(self) -> list[tuple[float, float]]:
+        """(monotonic time, seconds) of each state the thread read after the host held it up
+        that long; the most recent 4096, oldest first.
+
+        Held up is the longer of two kernel records: the thread's wait on a run queue
+        (``RunQueueWait``; a SCHED_FIFO thread waits there only for the kernel or a thread
+        above it) and how late it woke for a state that arrived while it slept in
+        ``select`` (the segment's kernel stamp, ``arrival_time``; an idle virtual CPU halted
+        to its hypervisor wakes milliseconds late). Neither counts the link's own work."""
         with self._lock:
-            return list(self._cpu_waits)
+            return list(self._host_waits)
 
     def pop_faults(self) -> list[FaultEvent]:
         """Faults not returned by an earlier pop_faults call."""
@@ -538,10 +545,12 @@ class UR5Communicator:
         with self._lock:
             self._stale = False
         self._waits.lap()  # from this stream's start
+        stamp_arrivals(state_sock)  # to tell a late wake-up from the state's arrival
         while not self._closing.is_set():
             now = time.monotonic()
             limit = self.config.reconnect_after if self._stale else self.stale_after()
             wait = max(0.0, min(0.05, last_rx + limit - now))
+            entered = time.monotonic()
             readable, _, _ = select.select(socks, [], [], wait)
             now = time.monotonic()
             if not readable:
@@ -564,10 +573,15 @@ class UR5Communicator:
                         return
                 continue
             states: list[RealtimeState | RtdeState] = []
+            arrived = now
             for ready in readable:
                 name = "RTDE" if ready is not sock else "realtime"
                 try:
-                    data = ready.recv(65536)
+                    if ready is state_sock:
+                        data, ancdata, _, _ = ready.recvmsg(65536, STAMP_SPACE)
+                        arrived = arrival_time(ancdata, now)
+                    else:
+                        data = ready.recv(65536)
                 except (TimeoutError, BlockingIOError):
                     continue
                 except OSError as exc:
@@ -601,10 +615,12 @@ class UR5Communicator:
             if not states:
                 continue
             last_rx = now
-            waited = self._waits.lap()
-            if waited > CPU_WAIT_RECORD_S:
+            # held off by the host: woken late for a state that had arrived while it waited
+            # in select, or runnable but kept off a CPU, whichever is longer
+            held = max(now - max(arrived, entered), self._waits.lap())
+            if held > HOST_WAIT_RECORD_S:
                 with self._lock:
-                    self._cpu_waits.append((now, waited))
+                    self._host_waits.append((now, held))
             if self._stale:
                 with self._lock:
                     self._stale = False

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ppor.ur5.link.arrival import STAMP_SPACE, arrival_time, stamp_arrivals
 from ppor.ur5.link.dashboard import DashboardServer
 from ppor.ur5.link.packets import build_packet, layout_for_firmware, layout_for_size
 from ppor.ur5.link.rtde_server import RtdeServer
@@ -100,27 +101,6 @@ class ReceivedCommand:
     line: str
     accepted: bool
     packet_seq: int  # sequence number of the last packet sent before it arrived
-
-
-# Linux's SO_TIMESTAMPNS (Python does not name it): the kernel stamps each received segment
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
-_STAMP_SPACE = socket.CMSG_SPACE(16)  # one struct timespec
-
-
-def arrival_time(ancdata: list[tuple[int, int, bytes]], now: float) -> float:
-    """When a received command reached the socket, on the monotonic clock.
-
-    The reader stamps what the kernel stamped on arrival (CLOCK_REALTIME, moved to the
-    monotonic clock by their offset now), not when it woke to read it: on a loaded host the
-    emulator's reader has woken 10 ms after a command the link sent on time, which a real
-    controller, reading on its own machine, never does. ``now`` where the kernel gave none.
-    """
-    for level, kind, data in ancdata:
-        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= 16:
-            sec, nsec = int.from_bytes(data[:8], "little"), int.from_bytes(data[8:16], "little")
-            offset = time.time_ns() - time.monotonic_ns()
-            return min(now, (sec * 1_000_000_000 + nsec - offset) / 1e9)
-    return now
 
 
 @dataclass
@@ -555,11 +535,10 @@ class UR5Emulator:
         buf = b""
         sock = client.sock
         sock.settimeout(0.5)  # also bounds the tick thread's sendall to a stuck client
-        with contextlib.suppress(OSError):
-            sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+        stamp_arrivals(sock)  # a command's time is when it arrived, not when it was read
         while client.alive and not self._stop.is_set():
             try:
-                chunk, ancdata, _, _ = sock.recvmsg(65536, _STAMP_SPACE)
+                chunk, ancdata, _, _ = sock.recvmsg(65536, STAMP_SPACE)
             except TimeoutError:
                 continue
             except OSError:
