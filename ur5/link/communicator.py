@@ -297,7 +297,9 @@ class UR5Communicator:
         (``RunQueueWait``; a SCHED_FIFO thread waits there only for the kernel or a thread
         above it) and how late it woke for a state that arrived while it slept in
         ``select`` (the segment's kernel stamp, ``arrival_time``; an idle virtual CPU halted
-        to its hypervisor wakes milliseconds late). Neither counts the link's own work."""
+        to its hypervisor wakes milliseconds late; when it slept through a state, the first
+        of the burst it then read dates the wake-up, by the controller's clock). Neither
+        counts the link's own work."""
         with self._lock:
             return list(self._host_waits)
 
@@ -616,8 +618,11 @@ class UR5Communicator:
                 continue
             last_rx = now
             # held off by the host: woken late for a state that had arrived while it waited
-            # in select, or runnable but kept off a CPU, whichever is longer
-            held = max(now - max(arrived, entered), self._waits.lap())
+            # in select, or runnable but kept off a CPU, whichever is longer. The kernel
+            # stamps the newest segment of a read; a burst's first state arrived earlier by
+            # the controller's own clock (a wake-up slept through is a burst of two)
+            first = arrived - (states[-1].time - states[0].time)
+            held = max(now - max(first, entered), self._waits.lap())
             if held > HOST_WAIT_RECORD_S:
                 with self._lock:
                     self._host_waits.append((now, held))
