@@ -89,7 +89,8 @@ def test_the_arm_samples_at_125_hz_on_a_500_hz_stream() -> None:
         # is followed by an earlier one, back on the schedule. The first step can be shorter:
         # the schedule is the controller's 8 ms grid, which the first sample joins
         steps = np.diff([t0, *times])
-        assert np.all(steps > 0) and times[-1] - times[0] >= 24 * 0.008 - 0.002, steps
+        # 2 ms of slack, and 1e-9 for the float sum (0.722 - 0.532 < 0.19 failed at exactly 0.19)
+        assert np.all(steps > 0) and times[-1] - times[0] >= 24 * 0.008 - 0.002 - 1e-9, steps
         assert np.sum(np.isclose(steps, 0.008)) >= len(steps) / 3, steps
         assert comm.stats.stream_period == pytest.approx(0.002)
 
