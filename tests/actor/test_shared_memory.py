@@ -242,6 +242,14 @@ def _params(manifest: list[tuple[str, tuple[int, ...]]], value: float) -> dict[s
     return {k: np.full(s, value, np.float32) for k, s in manifest}
 
 
+def _value(version: int) -> float:
+    """Every number of a test version: exact in float32, and small enough that the policy
+    still acts finitely (all weights at 875 do not, and take() refuses such a version, so a
+    writer that ran past about version 5,700 never had its last one taken). Versions 4,096
+    apart share a value; a torn copy would mix two neighbours, never those."""
+    return (version % 4096) / 8.0
+
+
 def _write_versions(name: str, manifest: list, n_max: int, enough: Any, last: Any) -> None:
     """Writer process: versions 1, 2, ... as fast as it can, every number in one equal to it,
     until the reader says it has read enough (or ``n_max``); ``last`` is the final version."""
@@ -252,7 +260,7 @@ def _write_versions(name: str, manifest: list, n_max: int, enough: Any, last: An
     v = 0
     while v < n_max and not (v > 0 and enough.is_set()):
         v += 1
-        x = v / 8.0  # exact in float32; a policy whose log-std stays below exp's overflow
+        x = _value(v)
         out.write(v, v, v, v, meta, _params(manifest, x), np.full(d, x), np.full(d, x), x)
         if v % 4 == 0:
             time.sleep(0.0005)  # some versions land mid-copy, some between takes
@@ -285,13 +293,13 @@ def test_the_weights_double_buffer_never_yields_a_torn_parameter_set() -> None:
             got = seg.record.read() if seg is not None else None
             if got is not None:  # the record itself, copied while the writer writes
                 f = seg.unpack(got[1])
-                x = f["version"] / 8.0
+                x = _value(int(f["version"]))
                 assert bool((f["params"] == x).all() and (f["norm_mean"] == x).all()), x
                 raw += 1
             h = slot.take()
             if h is None:
                 continue
-            v = h.version / 8.0
+            v = _value(h.version)
             flat = torch.cat([p.detach().reshape(-1) for p in h.agent.parameters()])
             assert bool((flat == v).all()), f"torn: v{h.version} holds {flat.unique()[:5]}"
             norm = h.agent.normalizer
