@@ -112,11 +112,11 @@ def _moving(
     kind: type[ProcessCommunicator] | type[UR5Communicator],
 ) -> Iterator[tuple[_RemoteEmulator, Any, int]]:
     """An emulator in its own process, a started communicator already sending speedj, and
-    the loop count that holds the GIL for 0.25 s; the communicator is closed on exit."""
+    the loop count that holds the GIL for 0.5 s; the communicator is closed on exit."""
     with remote_emulator() as emu:
         config = LinkConfig(port=emu.port, dashboard_port=emu.dashboard_port)
         comm = kind(config).start(wait=5.0)
-        n = _gil_holder(0.25)
+        n = _gil_holder(0.5)  # twice the 0.25 s needed: one CI run took half its calibration
         try:
             comm.speedj(QD)
             time.sleep(0.1)
