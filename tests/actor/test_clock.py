@@ -194,45 +194,54 @@ def test_freeze_heap_takes_every_live_object_out_of_collections() -> None:
     assert alive_ref() is None
 
 
+_RUN_QUEUE_PROBE = """
+import json, os, subprocess, sys, time
+from ppor.clock import RunQueueWait
+
+cpu = int(sys.argv[1])
+os.sched_setaffinity(0, {cpu})
+waits = RunQueueWait()
+assert waits.available
+hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+try:
+    os.sched_setaffinity(hog.pid, {cpu})
+    time.sleep(0.2)  # the hog is running
+    waits.lap()
+    cpu0, wall0 = time.thread_time(), time.monotonic()
+    while time.monotonic() < wall0 + 0.3:
+        pass
+    wait = waits.lap()
+    result = {"wait": wait, "cpu": time.thread_time() - cpu0, "wall": time.monotonic() - wall0}
+finally:
+    hog.kill()
+    hog.wait()
+    waits.close()
+print(json.dumps(result))
+"""
+
+
 def test_run_queue_wait_sees_a_thread_kept_off_its_cpu() -> None:
-    """A busy process pinned to the same CPU as this spinning thread: for 0.3 s of wall time
+    """A busy process pinned to the same CPU as a spinning thread: for 0.3 s of wall time
     the thread runs about half of it and waits on the run queue for the rest. A thread that
     never sleeps is either running or waiting, so its CPU time and its wait add up to the
-    wall time, however loaded the machine is."""
+    wall time, however loaded the machine is. The spinner is the only thread of a fresh
+    interpreter: in pytest's process another Python thread can take the GIL, and a thread
+    asleep on the GIL is neither running nor waiting (clean-clone CI: 37 ms of 310 ms)."""
+    import json
     import os
     import subprocess
     import sys
-    import threading
-
-    from ppor.clock import RunQueueWait
 
     if not os.path.exists("/proc/thread-self/schedstat"):
         pytest.skip("this kernel has no schedstat")
     cpu = min(os.sched_getaffinity(0))
-    result: dict[str, float] = {}
-
-    def measure() -> None:
-        os.sched_setaffinity(0, {cpu})  # this thread only
-        waits = RunQueueWait()
-        assert waits.available
-        hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-        try:
-            os.sched_setaffinity(hog.pid, {cpu})
-            time.sleep(0.2)  # the hog is running
-            waits.lap()
-            cpu0, wall0 = time.thread_time(), time.monotonic()
-            while time.monotonic() < wall0 + 0.3:
-                pass
-            result["wait"] = waits.lap()
-            result["cpu"] = time.thread_time() - cpu0
-            result["wall"] = time.monotonic() - wall0
-        finally:
-            hog.kill()
-            hog.wait()
-            waits.close()
-
-    worker = threading.Thread(target=measure)
-    worker.start()
-    worker.join(10.0)
+    probe = subprocess.run(
+        [sys.executable, "-c", _RUN_QUEUE_PROBE, str(cpu)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=True,
+    )
+    result = json.loads(probe.stdout)
     assert result["wait"] > 0.08, result  # about 0.15 s under a fair share
     assert abs(result["wait"] + result["cpu"] - result["wall"]) < 0.1 * result["wall"], result
