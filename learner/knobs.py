@@ -130,6 +130,11 @@ KNOBS: tuple[Knob, ...] = (
     Knob("bc_ir", "bool", "scale off-policy updates by the mean weight (BC-IR)"),
     Knob("off_target_kl", "float|off", "stop the off-policy stage once an epoch's KL exceeds this"),
     Knob(
+        "off_target_tv",
+        "float|off",
+        "stop the off-policy stage once an epoch's total variation from π_k exceeds this",
+    ),
+    Knob(
         "tv_adapt",
         "float|off",
         "GePPO's adaptive learning rate with this ε: ÷1.03 when an iteration's total "

@@ -61,6 +61,11 @@ class PPOConfig:
     # Stop the off-policy stage after an epoch whose mean approx KL(π_k ‖ π_θ) exceeds this
     # (None: run every epoch, as the paper). Not in the paper; see README.
     off_target_kl: float | None = None
+    # Stop the off-policy stage after an epoch whose mean total variation ½ E|π_θ/π_k − 1|
+    # exceeds this (None: off). With many epochs allowed it is the budget of the learner that
+    # never idles (issue 21, hypothesis 4): each batch's off-policy work runs until the
+    # policy has moved this far from π_k, not for a fixed count. Not in the paper.
+    off_target_tv: float | None = None
     # GePPO's learning-rate rule (Queeney et al., 2021), with this as its ε: after each
     # iteration, ÷1.03 when the policy's total-variation distance from π_k exceeds ε/2, ×1.03
     # when it is under ε/4 (None: off). The distance is ½ E|π_θ/π_k − 1| over the last
@@ -128,6 +133,7 @@ class PPOConfig:
             (self.vf_coef > 0, "value loss coefficient must be > 0"),
             (self.adam_eps > 0, "Adam epsilon must be > 0"),
             (self.off_target_kl is None or self.off_target_kl > 0, "off-policy KL must be > 0"),
+            (self.off_target_tv is None or self.off_target_tv > 0, "off-policy TV must be > 0"),
             (
                 self.lr_schedule in LR_SCHEDULES,
                 f"unknown learning-rate schedule {self.lr_schedule!r} "

@@ -166,10 +166,13 @@ def off_policy_stage(
                 )
         stats.merge(epoch_stats)
         epochs_run += 1
-        if cfg.off_target_kl is not None:
-            # KL(π_k ‖ π_θ) over this epoch's policy minibatches: stop before the policy
-            # leaves the region the resampled data describes.
-            if epoch_stats.means()["approx_kl"] > cfg.off_target_kl:
+        if cfg.off_target_kl is not None or cfg.off_target_tv is not None:
+            # KL(π_k ‖ π_θ) or TV over this epoch's policy minibatches: stop before the
+            # policy leaves the region the resampled data describes.
+            means = epoch_stats.means()
+            if cfg.off_target_kl is not None and means.get("approx_kl", 0.0) > cfg.off_target_kl:
+                break
+            if cfg.off_target_tv is not None and means.get("tv", 0.0) > cfg.off_target_tv:
                 break
     out = stats.means("off_")
     out["off_epochs_run"] = float(epochs_run)

@@ -31,7 +31,7 @@ NON_DEFAULT = {
     "state_std": True, "bc_ir": True, "off_target_kl": "0.05", "gamma": 0.98, "lam": 0.9,
     "traj_horizon": 3, "traj_clip": "off", "lambda_decay": False, "policy_rho_clip": "2",
     "off_value_minibatches": 5, "lambda_decay_every": 500, "vf_hidden": "256,256",
-    "tv_adapt": "0.03", "lr_anneal_steps": 150000, "log_std_init": -1.0,
+    "tv_adapt": "0.03", "off_target_tv": "0.04", "lr_anneal_steps": 150000, "log_std_init": -1.0,
 }  # fmt: skip
 
 
@@ -275,7 +275,7 @@ def test_log_std_init_sets_the_starting_spread_and_the_floor_still_holds() -> No
         _, log_std = cfg.build_agent(3, 2).pi.dist(obs)
         assert torch.allclose(log_std, torch.tensor(-1.0), atol=0.05), state_std
         floored = dataclasses.replace(cfg, log_std_init=-5.0).build_agent(3, 2)
-        assert float(floored.pi.dist(obs)[1].min()) >= -2.3
+        assert float(floored.pi.dist(obs)[1].detach().min()) >= -2.3
     _, default = PPOConfig().build_agent(3, 2).pi.dist(obs)
     assert torch.equal(default, torch.zeros(2))
 

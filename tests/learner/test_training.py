@@ -173,3 +173,26 @@ def test_off_policy_stage_stops_at_target_kl() -> None:
         stats = variant.iterate(synthetic_batch(200, 13, 4, 50, rng, 0))
         runs[kl] = stats["off_epochs_run"]
     assert runs[None] == 5.0 and runs[1e-12] == 1.0
+
+
+def test_off_policy_stage_stops_once_its_tv_from_pi_k_exceeds_the_budget() -> None:
+    """The budget of hypothesis 4 (issue 21): epochs run until the policy's total variation
+    from π_k passes it. A budget no epoch reaches runs them all; a budget the first epoch
+    passes stops there, and the stage's TV then exceeds it."""
+    from ppor.bench.common import synthetic_batch
+    from ppor.learner.variants import Variant
+    from ppor.policy.networks import Agent
+
+    rng = np.random.default_rng(0)
+    base = dataclasses.replace(
+        get_preset("fetch-replay"), batch_size=200, minibatch_size=50, on_epochs=1,
+        off_epochs=5, buffer_size=400,
+    )  # fmt: skip
+    batch = synthetic_batch(200, 13, 4, 50, rng, 0)
+    runs = {}
+    for tv in (None, 1e9, 1e-12):
+        cfg = dataclasses.replace(base, off_target_tv=tv)
+        runs[tv] = Variant(Agent(13, 4), cfg, seed=0).iterate(batch)
+    assert runs[None]["off_epochs_run"] == runs[1e9]["off_epochs_run"] == 5.0
+    assert runs[1e-12]["off_epochs_run"] == 1.0 and runs[1e-12]["off_tv"] > 1e-12
+    assert runs[None]["off_tv"] != runs[1e-12]["off_tv"]
