@@ -43,7 +43,8 @@ SPAWN = multiprocessing.get_context("spawn")
 
 # ------------------------------------------------------------------ an emulator process
 def _serve_emulator(conn: Any) -> None:
-    emu = UR5Emulator(EmulatorConfig(port=0, dashboard_port=0)).start()
+    # every port free: RTDE's default (30004) is taken by another test's emulator under -n 2
+    emu = UR5Emulator(EmulatorConfig(port=0, dashboard_port=0, rtde_port=0)).start()
     conn.send((emu.port, emu.dashboard_port))
     try:
         while True:
@@ -74,7 +75,10 @@ def remote_emulator() -> Iterator[_RemoteEmulator]:
     proc = SPAWN.Process(target=_serve_emulator, args=(child,), daemon=True)
     proc.start()
     try:
-        assert conn.poll(30), "the emulator process did not start"
+        deadline = time.monotonic() + 30
+        while not conn.poll(0.1):
+            assert proc.is_alive(), f"the emulator process exited ({proc.exitcode}) at start"
+            assert time.monotonic() < deadline, "the emulator process did not start in 30 s"
         yield _RemoteEmulator(conn, *conn.recv())
     finally:
         with contextlib.suppress(OSError):

@@ -124,8 +124,11 @@ def emulator_process(firmware: str) -> Iterator[dict[str, int]]:
             proc.wait()
 
 
+@pytest.mark.promise
 def test_ur_rtde_reads_joint_positions_from_the_emulator() -> None:
-    """One test for both firmwares: both need port 30004, which ur-rtde cannot change."""
+    """One test for both firmwares: both need port 30004, which ur-rtde cannot change. The
+    README promises the RTDE server was checked against ur-rtde, so under CI=true a skip
+    (ur-rtde missing, the port taken) fails."""
     rtde_receive = pytest.importorskip("rtde_receive")  # ur-rtde, a dev extra
     for firmware in ("3.15", "5.12"):
         with emulator_process(firmware):
