@@ -135,6 +135,12 @@ KNOBS: tuple[Knob, ...] = (
         "stop the off-policy stage once an epoch's total variation from π_k exceeds this",
     ),
     Knob(
+        "off_rounds",
+        "int",
+        "off-policy rounds per batch, each against a freshly recomputed R (π_k: its start)",
+        min=1,
+    ),
+    Knob(
         "tv_adapt",
         "float|off",
         "GePPO's adaptive learning rate with this ε: ÷1.03 when an iteration's total "

@@ -66,6 +66,13 @@ class PPOConfig:
     # never idles (issue 21, hypothesis 4): each batch's off-policy work runs until the
     # policy has moved this far from π_k, not for a fixed count. Not in the paper.
     off_target_tv: float | None = None
+    # Off-policy rounds per batch: each round has R recomputed with the newest π_θ and V_w,
+    # which becomes the next round's π_k, then runs the off-policy stage (1: Algorithm 2).
+    # More rounds move the policy by up to a trust region each, on the same transitions: the
+    # learner that spends the robot's time between batches (issue 21, hypothesis 4). In the
+    # service each round publishes its weights and waits for the server's recompute. Not in
+    # the paper.
+    off_rounds: int = 1
     # GePPO's learning-rate rule (Queeney et al., 2021), with this as its ε: after each
     # iteration, ÷1.03 when the policy's total-variation distance from π_k exceeds ε/2, ×1.03
     # when it is under ε/4 (None: off). The distance is ½ E|π_θ/π_k − 1| over the last
@@ -134,6 +141,7 @@ class PPOConfig:
             (self.adam_eps > 0, "Adam epsilon must be > 0"),
             (self.off_target_kl is None or self.off_target_kl > 0, "off-policy KL must be > 0"),
             (self.off_target_tv is None or self.off_target_tv > 0, "off-policy TV must be > 0"),
+            (self.off_rounds >= 1, "off-policy rounds must be >= 1"),
             (
                 self.lr_schedule in LR_SCHEDULES,
                 f"unknown learning-rate schedule {self.lr_schedule!r} "
@@ -164,6 +172,8 @@ class PPOConfig:
                 raise PporError(why)
         if self.variant == "ppo" and self.off_epochs:
             raise PporError("variant ppo has no off-policy stage; use --off-epochs 0")
+        if self.variant == "ppo" and self.off_rounds != 1:
+            raise PporError("variant ppo has no off-policy stage; use --off-rounds 1")
         return self
 
     def to_dict(self) -> dict:

@@ -246,7 +246,8 @@ class LearnerProcess(LearnerBus):
 
     def iterate(self, msg: OnPolicyBatch) -> dict[str, Any]:
         batch = batch_from_message(msg)
-        per_iteration = 2 if self.cfg.variant == "replay" else 1
+        # versions per iteration: one per off-policy round's recompute, and the final one
+        per_iteration = 1 + self.cfg.off_rounds if self.cfg.variant == "replay" else 1
         lag = row_policy_lag(self.version, batch.policy_version, per_iteration)
         # Rows acted by a policy more than max_policy_lag iterations old are in the replay
         # buffer already (the server keeps every row), but are not trained on as if they
@@ -256,11 +257,16 @@ class LearnerProcess(LearnerBus):
         n_on = len(batch) if young is None else int(young.sum())
         skip_on = young is not None and n_on < self.cfg.minibatch_size
 
+        rounds = 0
+
         def replay_ready() -> tuple[RemoteReplaySource, dict[str, float]]:
-            # The server holds R: publish the on-policy stage's weights, and wait until the
-            # server has recomputed R (the batch is in it already) with them.
+            nonlocal rounds
+            # The server holds R: publish the weights of the stage before (the on-policy
+            # stage, or the last off-policy round), and wait until the server has recomputed
+            # R (the batch is in it already) with them.
             self.version += 1
-            self.publish_weights(stage="on-policy")
+            self.publish_weights(stage="on-policy" if rounds == 0 else "off-policy")
+            rounds += 1
             self.state = "waiting for recompute"
             self.source.prepare(self.version)
             self.state = "off-policy"

@@ -200,7 +200,10 @@ def iterate(
 
     The normalisers take in the batch, the on-policy stage runs, then ``replay_ready`` puts
     the batch in R and has R recomputed with the updated networks (in process, or by the
-    replay server) and returns the source to draw from, with its own statistics.
+    replay server) and returns the source to draw from, with its own statistics. With
+    ``off_rounds`` > 1 it is called once per round: R (the batch in it once) is recomputed
+    with the last round's networks, and the off-policy stage runs again against them. The
+    off-policy statistics are the last round's; its epochs and recompute time are summed.
     ``on_policy_rows`` (a boolean mask, default all) are the rows the on-policy stage
     trains on; with fewer than one minibatch of them it does not run. Every row of the
     batch goes to R either way. ``progress`` is the fraction of the run's transitions
@@ -213,9 +216,16 @@ def iterate(
     stats["lr"] = updater.opt.lr
     stats["reward_scale"] = updater.reward_scale
     if cfg.variant == "replay":
-        source, ready_stats = replay_ready()
-        stats.update(ready_stats)
-        stats.update(off_policy_stage(updater, source, cfg))
+        epochs_run, recompute_ms = 0.0, 0.0
+        for _ in range(cfg.off_rounds):
+            source, ready_stats = replay_ready()
+            stats.update(ready_stats)
+            recompute_ms += ready_stats.get("recompute_ms", 0.0)
+            stats.update(off_policy_stage(updater, source, cfg))
+            epochs_run += stats["off_epochs_run"]
+        stats["off_epochs_run"] = epochs_run
+        if "recompute_ms" in stats:
+            stats["recompute_ms"] = recompute_ms
     stats["log_std"] = mean_log_std(updater.agent, batch.obs)
     # GePPO's rule measures the policy's move over the whole iteration: the last stage's TV
     # is against π_k, the policy that began it
@@ -244,8 +254,13 @@ class Variant:
         self.source = LocalReplaySource(self.buffer, agent, cfg, seed + 1)
 
     def iterate(self, batch: Batch, progress: float = 0.0) -> dict[str, float]:
+        added = False
+
         def replay_ready() -> tuple[MinibatchSource, dict[str, float]]:
-            self.buffer.add(batch)
+            nonlocal added
+            if not added:  # later off-policy rounds recompute R as it is
+                self.buffer.add(batch)
+                added = True
             ms = 1e3 * self.source.refresh(reward_scale=self.updater.reward_scale)
             return self.source, {"recompute_ms": ms, "replay_size": float(len(self.buffer))}
 

@@ -9,7 +9,9 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
+from ppor.errors import PporError
 from ppor.learner.presets import get_preset
 from ppor.learner.serial import RunSpec, greedy_policy_return, random_policy_return
 from ppor.learner.trainer import PPOTrainer
@@ -173,6 +175,36 @@ def test_off_policy_stage_stops_at_target_kl() -> None:
         stats = variant.iterate(synthetic_batch(200, 13, 4, 50, rng, 0))
         runs[kl] = stats["off_epochs_run"]
     assert runs[None] == 5.0 and runs[1e-12] == 1.0
+
+
+def test_off_rounds_recompute_r_and_rerun_the_stage_against_the_newer_pi_k() -> None:
+    """Hypothesis 4's rounds (issue 21): each round recomputes R with the last round's
+    networks, so its π_k is the policy the previous round ended at; the batch enters R once."""
+    from ppor.bench.common import synthetic_batch
+    from ppor.learner.variants import Variant
+    from ppor.policy.networks import Agent
+
+    rng = np.random.default_rng(0)
+    cfg = dataclasses.replace(
+        get_preset("fetch-replay"), batch_size=200, minibatch_size=50, on_epochs=1,
+        off_epochs=3, buffer_size=400, off_rounds=2,
+    )  # fmt: skip
+    variant = Variant(Agent(13, 4), cfg, seed=0)
+    anchors: list[torch.Tensor] = []
+    refresh = variant.source.refresh
+
+    def recorded(*args: object, **kwargs: object) -> float:
+        took = refresh(*args, **kwargs)
+        anchors.append(variant.source._tensors["logp_old"].clone())
+        return took
+
+    variant.source.refresh = recorded  # type: ignore[method-assign]
+    stats = variant.iterate(synthetic_batch(200, 13, 4, 50, rng, 0))
+    assert len(anchors) == 2 and len(variant.buffer) == 200
+    assert stats["off_epochs_run"] == 6.0
+    assert not torch.allclose(anchors[0], anchors[1])  # round 1 moved π_k of round 2
+    with pytest.raises(PporError, match="off-policy rounds"):
+        dataclasses.replace(cfg, off_rounds=0).validate()
 
 
 def test_off_policy_stage_stops_once_its_tv_from_pi_k_exceeds_the_budget() -> None:

@@ -224,6 +224,35 @@ def test_learner_and_replay_server_train_together(tmp_path, chunks) -> None:
     hub.close()
 
 
+def test_each_off_policy_round_waits_for_the_servers_recompute_of_its_weights(
+    tmp_path, chunks
+) -> None:
+    """Off-policy rounds in the service (issue 21, hypothesis 4): every round publishes the
+    weights it starts from and draws only from R recomputed with them, so an iteration of
+    two rounds publishes three versions (two recomputes, then the final weights)."""
+    hub = InMemoryHub()
+    server = make_server(hub, tmp_path)
+    cfg = dataclasses.replace(
+        get_preset("ur5-replay"), batch_size=200, minibatch_size=50, on_epochs=1,
+        off_epochs=2, buffer_size=400, off_rounds=2,
+    )  # fmt: skip
+    spec = LearnerSpec(cfg, 8, 2, total_steps=400, seed=0, run_dir=tmp_path)
+    learner = LearnerProcess(hub.transport(), RUN, spec)
+    worker = threading.Thread(target=learner.run_forever)
+    worker.start()
+    t = hub.transport()
+    enc = Encoder(RUN, "actor/a0")
+    for c in chunks[:8]:
+        t.publish(keys.rollouts(RUN, "a0"), enc.encode(c))
+    worker.join(120)
+    assert learner.state == "done" and learner.iteration == 2
+    assert learner.version == 6  # three versions per iteration of two rounds
+    assert learner.last_stats["off_epochs_run"] == 4.0
+    learner.close()
+    server.close()
+    hub.close()
+
+
 def test_seg_end_marks_actor_episode_and_gap_changes() -> None:
     obs = np.arange(12, dtype=np.float32).reshape(6, 2)
     nxt = obs + 2.0  # row t's successor is row t+1
