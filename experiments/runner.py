@@ -24,6 +24,7 @@ VARIANT_PRESETS = {
     "ppo9": "ppo9",
     "replay": "replay",
     "replay-literal": "replay-literal",
+    "replay-b800-tv": "replay-b800-tv",  # the replay-ratio study's frozen preset
     "sac": "sac",  # ppor's SAC (ur5-sac, fetch-sac), beside the sb3-sac peer
 }
 BASES = (*VARIANT_PRESETS, *PEERS)

@@ -232,6 +232,14 @@ PRESETS: dict[str, PPOConfig] = {
 _STUDY = dict(off_minibatches=10, reward_scale=True, log_std_min=-2.3, lr_schedule="linear")
 PRESETS["fetch-replay"] = dataclasses.replace(PRESETS["fetch-replay-literal"], **_STUDY)
 PRESETS["ur5-replay"] = dataclasses.replace(PRESETS["ur5-replay-literal"], **_STUDY)
+# The replay-ratio study's frozen preset (docs/results/replay-ratio-study.md, issue 21): the
+# default replay with an on-policy batch of 800 and minibatches of 20 (2.5x the default's
+# policy steps per transition on UR5) and GePPO's adaptive rate at eps = 0.1. On the finals'
+# seeds it reaches UR5-sim's 300 in 43k transitions (the default: 57k) and FetchReach's 90 %
+# success in 16k (the default: 23k).
+_B800_TV = dict(batch_size=800, minibatch_size=20, tv_adapt=0.1)
+PRESETS["fetch-replay-b800-tv"] = dataclasses.replace(PRESETS["fetch-replay"], **_B800_TV)
+PRESETS["ur5-replay-b800-tv"] = dataclasses.replace(PRESETS["ur5-replay"], **_B800_TV)
 
 
 def default_preset(env: str, variant: str) -> str:

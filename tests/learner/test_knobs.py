@@ -393,3 +393,16 @@ def test_an_iteration_measures_its_tv_and_adapts_on_it() -> None:
         replay_ready=lambda: (_ for _ in ()).throw(AssertionError("ppo has no replay")),
     )  # fmt: skip
     assert stats["tv"] > 1e-6 and stats["lr_multiplier"] == pytest.approx(1 / 1.03)
+
+
+@pytest.mark.parametrize("env", ["ur5-sim", "fetchreach-dense"])
+def test_the_b800_tv_preset_is_the_studys_flags_on_the_default_replay(env: str) -> None:
+    """The study froze its preset as flags on the default (docs/results/replay-ratio-study.md):
+    the named preset must be exactly those flags, on each family's default."""
+    from ppor.experiments.runner import preset_for
+
+    family = "ur5" if env.startswith("ur5") else "fetch"
+    flags = {"batch_size": 800, "minibatch_size": 20, "tv_adapt": "0.1"}
+    _, from_flags = build_config(env, "replay", f"{family}-replay", flags)
+    _, named = build_config(env, "replay", preset_for(env, "replay-b800-tv"), {})
+    assert named == from_flags and named != get_preset(f"{family}-replay")
