@@ -31,7 +31,8 @@ NON_DEFAULT = {
     "state_std": True, "bc_ir": True, "off_target_kl": "0.05", "gamma": 0.98, "lam": 0.9,
     "traj_horizon": 3, "traj_clip": "off", "lambda_decay": False, "policy_rho_clip": "2",
     "off_value_minibatches": 5, "lambda_decay_every": 500, "vf_hidden": "256,256",
-    "tv_adapt": "0.03", "off_target_tv": "0.04", "off_rounds": 3, "lr_anneal_steps": 150000, "log_std_init": -1.0,
+    "tv_adapt": "0.03", "off_target_tv": "0.04", "off_rounds": 3, "lr_anneal_steps": 150000,
+    "log_std_init": -1.0,
 }  # fmt: skip
 
 
