@@ -25,6 +25,7 @@ VARIANT_PRESETS = {
     "replay": "replay",
     "replay-literal": "replay-literal",
     "replay-b800-tv": "replay-b800-tv",  # the replay-ratio study's frozen preset
+    "replay-b800-tv-g97": "replay-b800-tv-g97",  # and its second candidate, gamma 0.97
     "sac": "sac",  # ppor's SAC (ur5-sac, fetch-sac), beside the sb3-sac peer
 }
 BASES = (*VARIANT_PRESETS, *PEERS)

@@ -397,13 +397,18 @@ def test_an_iteration_measures_its_tv_and_adapts_on_it() -> None:
 
 
 @pytest.mark.parametrize("env", ["ur5-sim", "fetchreach-dense"])
-def test_the_b800_tv_preset_is_the_studys_flags_on_the_default_replay(env: str) -> None:
-    """The study froze its preset as flags on the default (docs/results/replay-ratio-study.md):
-    the named preset must be exactly those flags, on each family's default."""
+@pytest.mark.parametrize(
+    ("variant", "extra"), [("replay-b800-tv", {}), ("replay-b800-tv-g97", {"gamma": 0.97})]
+)
+def test_the_studys_named_presets_are_its_flags_on_the_default_replay(
+    env: str, variant: str, extra: dict
+) -> None:
+    """The study froze its presets as flags on the default (docs/results/replay-ratio-study.md):
+    each named preset must be exactly those flags, on each family's default."""
     from ppor.experiments.runner import preset_for
 
     family = "ur5" if env.startswith("ur5") else "fetch"
-    flags = {"batch_size": 800, "minibatch_size": 20, "tv_adapt": "0.1"}
+    flags = {"batch_size": 800, "minibatch_size": 20, "tv_adapt": "0.1", **extra}
     _, from_flags = build_config(env, "replay", f"{family}-replay", flags)
-    _, named = build_config(env, "replay", preset_for(env, "replay-b800-tv"), {})
+    _, named = build_config(env, "replay", preset_for(env, variant), {})
     assert named == from_flags and named != get_preset(f"{family}-replay")
