@@ -228,7 +228,7 @@ def iterate(
             stats["recompute_ms"] = recompute_ms
     stats["log_std"] = mean_log_std(updater.agent, batch.obs)
     # GePPO's rule measures the policy's move over the whole iteration: the last stage's TV
-    # is against π_k, the policy that began it
+    # is against π_k, the policy that began it (with off-policy rounds: that began the last)
     tv = stats.get("off_tv", stats.get("tv", float("nan")))
     updater.adapt_lr(tv)
     stats["lr_multiplier"] = updater.lr_multiplier
