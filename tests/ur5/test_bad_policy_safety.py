@@ -223,6 +223,19 @@ def test_a_command_is_stamped_when_it_reached_the_socket_not_when_it_was_read() 
     reader, _ = server.accept()
     try:
         assert stamp_arrivals(reader)
+        # Linux turns receive stamps on in a deferred work item when no other socket has
+        # them on, and stamps a segment that arrived before then at its read: wait until a
+        # segment read 20 ms after it was sent is stamped earlier (clean-clone CI: a stamp
+        # equal to the read time, 50 ms late).
+        deadline = time.monotonic() + 5.0
+        while True:
+            sender.sendall(b"x")
+            time.sleep(0.02)
+            _, ancdata, _, _ = reader.recvmsg(4096, STAMP_SPACE)
+            now = time.monotonic()
+            if arrival_time(ancdata, now) < now - 0.01:
+                break
+            assert now < deadline, "the kernel never stamped a segment on arrival"
         sender.sendall(b"stopj(2.0)\n")
         sent = time.monotonic()
         time.sleep(0.05)  # the reader wakes 50 ms late
