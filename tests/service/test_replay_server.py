@@ -195,6 +195,19 @@ def test_server_recomputes_with_the_learners_settings_and_reward_scale(tmp_path,
     hub.close()
 
 
+def learn_from_chunks(hub, spec, chunks) -> LearnerProcess:
+    """A learner over ``hub`` that runs until ``spec.total_steps``, fed ``chunks`` as actor a0."""
+    learner = LearnerProcess(hub.transport(), RUN, spec)
+    worker = threading.Thread(target=learner.run_forever)
+    worker.start()
+    t = hub.transport()
+    enc = Encoder(RUN, "actor/a0")
+    for c in chunks:
+        t.publish(keys.rollouts(RUN, "a0"), enc.encode(c))
+    worker.join(120)
+    return learner
+
+
 def test_learner_and_replay_server_train_together(tmp_path, chunks) -> None:
     hub = InMemoryHub()
     server = make_server(hub, tmp_path)
@@ -203,14 +216,7 @@ def test_learner_and_replay_server_train_together(tmp_path, chunks) -> None:
         off_epochs=2, buffer_size=400,
     )  # fmt: skip
     spec = LearnerSpec(cfg, 8, 2, total_steps=600, seed=0, run_dir=tmp_path)
-    learner = LearnerProcess(hub.transport(), RUN, spec)
-    worker = threading.Thread(target=learner.run_forever)
-    worker.start()
-    t = hub.transport()
-    enc = Encoder(RUN, "actor/a0")
-    for c in chunks[:12]:
-        t.publish(keys.rollouts(RUN, "a0"), enc.encode(c))
-    worker.join(120)
+    learner = learn_from_chunks(hub, spec, chunks[:12])
     assert learner.state == "done" and learner.iteration == 3
     assert learner.version == 6  # two versions per replay iteration, after v0
     assert 0.0 < learner.last_stats["ess_frac_value"] <= 1.0
@@ -237,14 +243,7 @@ def test_each_off_policy_round_waits_for_the_servers_recompute_of_its_weights(
         off_epochs=2, buffer_size=400, off_rounds=2,
     )  # fmt: skip
     spec = LearnerSpec(cfg, 8, 2, total_steps=400, seed=0, run_dir=tmp_path)
-    learner = LearnerProcess(hub.transport(), RUN, spec)
-    worker = threading.Thread(target=learner.run_forever)
-    worker.start()
-    t = hub.transport()
-    enc = Encoder(RUN, "actor/a0")
-    for c in chunks[:8]:
-        t.publish(keys.rollouts(RUN, "a0"), enc.encode(c))
-    worker.join(120)
+    learner = learn_from_chunks(hub, spec, chunks[:8])
     assert learner.state == "done" and learner.iteration == 2
     assert learner.version == 6  # three versions per iteration of two rounds
     assert learner.last_stats["off_epochs_run"] == 4.0
