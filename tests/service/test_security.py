@@ -301,8 +301,11 @@ def test_tls_and_passwords_keep_clients_without_credentials_out(tmp_path: Path) 
                 answers += [t.get(k, q, timeout=0.3) for k, q in requests.items()]
             time.sleep(0.2)
         window_end = time.monotonic()
+        # both processes publish Stats once a second, each on its own phase: wait for both
         watch.wait(lambda: watch.value("actor", "a0", "policy_version", since=window_end + 0.5)
                    is not None, 10, "fresh actor stats")  # fmt: skip
+        watch.wait(lambda: watch.value("replay", "replay", "log_records", since=window_end)
+                   is not None, 10, "fresh replay server stats")  # fmt: skip
         assert watch.value("actor", "a0", "policy_version", since=window_end) == last
         assert watch.value("actor", "a0", "refused", since=window_end) == 0
         assert watch.acks == [], "the replay server stored an intruder's chunk"
