@@ -20,7 +20,7 @@ import typer
 
 from ppor.bench.common import report, synthetic_batch, time_median
 from ppor.errors import PporError
-from ppor.learner.presets import PPOConfig, get_preset
+from ppor.learner.presets import DEFAULT_REPLAY, PPOConfig, get_preset
 from ppor.learner.variants import Variant, off_policy_stage, on_policy_stage
 from ppor.policy.networks import Agent
 
@@ -181,26 +181,38 @@ def command(
     if family is not None:
         costs = iteration_costs(family, max(1, repeats // 2))
         payload["iteration_s"] = costs
-        base = costs[f"{family}-ppo30"]
+        per_k = {n: 1000 * t / get_preset(n).batch_size for n, t in costs.items()}
+        payload["learner_s_per_1000_transitions"] = per_k
+        ppo30 = f"{family}-ppo30"
         for name, t in costs.items():
-            rows.append((f"whole iteration, {name}", f"{t:.2f} s  ({t / base:.2f}× PPO-30)"))
-        payload["replay_over_ppo30"] = costs[f"{family}-replay"] / base
+            rows.append((f"whole iteration, {name} (batch {get_preset(name).batch_size})",
+                         f"{t:.2f} s  ({t / costs[ppo30]:.2f}× PPO-30); "
+                         f"{per_k[name]:.2f} s per 1000 transitions "
+                         f"({per_k[name] / per_k[ppo30]:.2f}×)"))  # fmt: skip
+        default = f"{family}-{DEFAULT_REPLAY}"
+        payload["replay_over_ppo30"] = costs[default] / costs[ppo30]
+        payload["replay_over_ppo30_per_transition"] = per_k[default] / per_k[ppo30]
     report("learner", rows, payload, json_out)
 
 
 def iteration_costs(family: str, repeats: int) -> dict[str, float]:
     """Median seconds of one whole iteration (normalisers, on-policy stage, buffer add and
-    recompute, off-policy stage) of PPO-30, the default replay and the paper-literal replay,
-    with a full buffer: the learner's cost per batch on a robot host."""
+    recompute, off-policy stage) of PPO-30, the default replay, the first study's replay and
+    the paper-literal replay, with a full buffer: the learner's cost per batch on a robot
+    host. Their batches differ, so the caller also gives the cost per transition."""
     if family not in ("ur5", "fetch"):
         raise PporError(f"unknown family {family!r} (choose ur5 or fetch)")
     obs_dim, act_dim = (8, 2) if family == "ur5" else (13, 4)
     rng = np.random.default_rng(1)
     out = {}
-    for name in (f"{family}-ppo30", f"{family}-replay", f"{family}-replay-literal"):
+    names = ("ppo30", DEFAULT_REPLAY, "replay", "replay-literal")
+    for name in (f"{family}-{n}" for n in names):
         cfg = get_preset(name)
         variant = Variant(cfg.build_agent(obs_dim, act_dim), cfg, seed=0)
-        batches = [synthetic_batch(cfg.batch_size, obs_dim, act_dim, 50, rng, v) for v in range(5)]
+        fill = cfg.buffer_size // cfg.batch_size  # batches in a full buffer, then one more
+        batches = [
+            synthetic_batch(cfg.batch_size, obs_dim, act_dim, 50, rng, v) for v in range(fill + 1)
+        ]
         for b in batches[:-1]:
             variant.buffer.add(b)
         variant.iterate(batches[-1])  # warm-up, and a full buffer from here on

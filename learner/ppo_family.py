@@ -28,7 +28,7 @@ if TYPE_CHECKING:  # the CLI imports the families at start: torch and Zenoh load
 def build_config(
     env: str, variant: str, preset: str | None, knobs: dict[str, Any] | None = None
 ) -> tuple[str, PPOConfig]:
-    """Preset (explicit, or the paper's for this env and variant) plus the given knobs."""
+    """Preset (explicit, or the default for this env and variant) plus the given knobs."""
     from ppor.learner.knobs import split_overrides
     from ppor.learner.presets import default_preset, get_preset
 

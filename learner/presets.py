@@ -223,9 +223,10 @@ PRESETS: dict[str, PPOConfig] = {
     "ur5-ppo9": _PPO9,
 }
 
-# The default replay of each family, chosen by the study in docs/results/ (README, Results):
-# the paper's epochs and batches, with an off-policy epoch of 10 minibatches (not
-# batch/minibatch: 40 diverged late), rewards scaled by the running return std (value
+# The replay of each family that the first study chose (docs/results/, README, Results), the
+# default until the replay-ratio study replaced it (below): the paper's epochs and batches,
+# with an off-policy epoch of 10 minibatches (not batch/minibatch: 40 diverged late),
+# rewards scaled by the running return std (value
 # clipping in raw return units held the critic back), a log-std floor of -2.3 (sigma 0.1:
 # without it sigma collapses on FetchReach's unused gripper dimension) and a learning rate
 # annealed to 0 over the run (without it FetchReach degraded after 130k).
@@ -233,16 +234,19 @@ _STUDY = dict(off_minibatches=10, reward_scale=True, log_std_min=-2.3, lr_schedu
 PRESETS["fetch-replay"] = dataclasses.replace(PRESETS["fetch-replay-literal"], **_STUDY)
 PRESETS["ur5-replay"] = dataclasses.replace(PRESETS["ur5-replay-literal"], **_STUDY)
 # The replay-ratio study's frozen preset (docs/results/replay-ratio-study.md, issue 21): the
-# default replay with an on-policy batch of 800 and minibatches of 20 (2.5x the default's
+# first study's replay with an on-policy batch of 800 and minibatches of 20 (2.5x its
 # policy steps per transition on UR5) and GePPO's adaptive rate at eps = 0.1. On the finals'
-# seeds it reaches UR5-sim's 300 in 43k transitions (the default: 57k) and FetchReach's 90 %
-# success in 16k (the default: 23k).
+# seeds it reaches UR5-sim's 300 in 43k transitions (`*-replay`: 57k) and FetchReach's 90 %
+# success in 16k (`*-replay`: 22k).
 _B800_TV = dict(batch_size=800, minibatch_size=20, tv_adapt=0.1)
 PRESETS["fetch-replay-b800-tv"] = dataclasses.replace(PRESETS["fetch-replay"], **_B800_TV)
 PRESETS["ur5-replay-b800-tv"] = dataclasses.replace(PRESETS["ur5-replay"], **_B800_TV)
 # Its second candidate (rounds 13-15 and the finals after them): the same with gamma = 0.97.
 # The tasks' episodes are short (UR5-sim 100 steps, FetchReach 50) and their rewards dense;
-# on the finals' seeds it reaches UR5-sim's 300 in 32k and FetchReach's 90 % in fewer.
+# on the finals' seeds it reaches UR5-sim's 300 in 32k (the old default: 57k) and
+# FetchReach's 90 % in 13k (22k), and it leads the old default on both held-out tasks
+# (docs/results/heldout-tasks.md). So it is the default replay (issue 21's rule for a new
+# default: it wins on both tasks and does not lose on the held-out ones).
 for _family in ("fetch", "ur5"):
     _base = PRESETS[f"{_family}-replay-b800-tv"]
     PRESETS[f"{_family}-replay-b800-tv-g97"] = dataclasses.replace(
@@ -250,10 +254,15 @@ for _family in ("fetch", "ur5"):
     )
 
 
+DEFAULT_REPLAY = "replay-b800-tv-g97"  # the default replay preset, after the family's prefix
+
+
 def default_preset(env: str, variant: str) -> str:
-    """The paper's preset for an env family and variant (UR5 tasks take Table II)."""
+    """The preset for an env family and variant when none is named: the paper's PPO-10 for
+    ``ppo``, the replay-ratio study's for ``replay`` (UR5 tasks take the ``ur5-`` family,
+    every other env the ``fetch-`` one)."""
     family = "ur5" if env.startswith("ur5") else "fetch"
-    return f"{family}-ppo10" if variant == "ppo" else f"{family}-replay"
+    return f"{family}-ppo10" if variant == "ppo" else f"{family}-{DEFAULT_REPLAY}"
 
 
 def get_preset(name: str) -> PPOConfig:

@@ -33,7 +33,8 @@ def test_every_variant_resolves_to_the_family_that_lists_it() -> None:
 
 def test_a_preset_implies_its_family_and_another_familys_preset_is_refused() -> None:
     assert build_train_config("ur5-sim", None, "ur5-sac", None)[:2] == ("sac", "ur5-sac")
-    assert build_train_config("ur5-sim", None, None, None)[:2] == ("replay", "ur5-replay")
+    default = ("replay", "ur5-replay-b800-tv-g97")
+    assert build_train_config("ur5-sim", None, None, None)[:2] == default
     assert build_train_config("fetchreach", "sac", None, None)[:2] == ("sac", "fetch-sac")
     with pytest.raises(PporError, match="preset 'ur5-sac' is for variant sac, not 'replay'"):
         build_train_config("ur5-sim", "replay", "ur5-sac", None)

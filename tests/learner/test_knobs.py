@@ -403,8 +403,9 @@ def test_an_iteration_measures_its_tv_and_adapts_on_it() -> None:
 def test_the_studys_named_presets_are_its_flags_on_the_default_replay(
     env: str, variant: str, extra: dict
 ) -> None:
-    """The study froze its presets as flags on the default (docs/results/replay-ratio-study.md):
-    each named preset must be exactly those flags, on each family's default."""
+    """The study froze its presets as flags on the replay it started from, the first study's
+    ``*-replay`` (docs/results/replay-ratio-study.md): each named preset must be exactly
+    those flags on it."""
     from ppor.experiments.runner import preset_for
 
     family = "ur5" if env.startswith("ur5") else "fetch"
@@ -412,3 +413,21 @@ def test_the_studys_named_presets_are_its_flags_on_the_default_replay(
     _, from_flags = build_config(env, "replay", f"{family}-replay", flags)
     _, named = build_config(env, "replay", preset_for(env, variant), {})
     assert named == from_flags and named != get_preset(f"{family}-replay")
+
+
+@pytest.mark.parametrize(
+    ("env", "family"),
+    [("ur5-sim", "ur5"), ("fetchreach-dense", "fetch"), ("fetchreach", "fetch"),
+     ("gym:Reacher-v5", "fetch")],
+)  # fmt: skip
+def test_a_replay_run_without_a_preset_is_the_replay_ratio_studys_second_candidate(
+    env: str, family: str
+) -> None:
+    """The study's rule for a new default was met by b800-tv-g97 (replay-ratio-study.md):
+    ``--variant replay`` with no preset is it, in the learner and in the replay server alike
+    (both resolve it here), and ``ppo`` keeps the paper's PPO-10."""
+    name, cfg = build_config(env, "replay", None, {})
+    assert name == f"{family}-replay-b800-tv-g97" and cfg == get_preset(name)
+    assert (cfg.batch_size, cfg.minibatch_size, cfg.tv_adapt, cfg.gamma) == (800, 20, 0.1, 0.97)
+    assert cfg.off_epochs > 0 and cfg.reward_scale and cfg.lr_schedule == "linear"
+    assert build_config(env, "ppo", None, {})[0] == f"{family}-ppo10"

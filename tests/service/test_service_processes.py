@@ -22,13 +22,18 @@ from ppor.service.run import Service, ServicePlan, resolve_loop_core
 
 
 def test_three_processes_learn_in_lockstep(tmp_path) -> None:
-    """Replay server, learner and actor as processes on FetchReachDense, where learning
-    shows within a test's budget: the learned policy beats random actions clearly."""
+    """Replay server, learner and actor as processes on FetchReachDense with the default
+    replay, where learning shows within a test's budget: the learned policy beats random
+    actions clearly."""
+    from ppor.learner.families import build_train_config
+
+    batch = build_train_config("fetchreach-dense", "replay", None, None)[2].batch_size
+    steps = 12 * batch
     p = ServicePlan(
-        env="fetchreach-dense", clock="fast", lockstep=True, steps=19200,
+        env="fetchreach-dense", clock="fast", lockstep=True, steps=steps,
         out=tmp_path / "run", port=free_port(),
     )  # fmt: skip
-    svc = Service(p, 1600)
+    svc = Service(p, batch)
     try:
         deadline = time.monotonic() + 400
         while svc.procs["learner"].poll() is None and time.monotonic() < deadline:
@@ -38,16 +43,16 @@ def test_three_processes_learn_in_lockstep(tmp_path) -> None:
         codes = svc.stop_all()
     assert codes == {"actor": 0, "learner": 0, "replay": 0}
     rows = learner_rows(p.out)
-    assert [int(r["steps"]) for r in rows] == [1600 * (i + 1) for i in range(12)]
+    assert [int(r["steps"]) for r in rows] == [batch * (i + 1) for i in range(12)]
     # lockstep: every batch was acted by the final weights of the iteration before it
     assert all(int(r["policy_lag"]) == 0 for r in rows)
     assert all(0.0 < float(r["ess_frac_policy"]) <= 1.0 for r in rows)
     # the service logs like the serial trainer: episodes and returns from the batches,
     # wall time, config.json (env and hyper-parameters) and TensorBoard events
-    assert int(rows[-1]["episodes"]) == 19200 // 50 and float(rows[-1]["mean_return_100"]) < 0
+    assert int(rows[-1]["episodes"]) == steps // 50 and float(rows[-1]["mean_return_100"]) < 0
     assert float(rows[-1]["wall_s"]) > float(rows[0]["wall_s"]) > 0
     saved = json.loads((p.out / "config.json").read_text())
-    assert saved["env"] == "fetchreach-dense" and saved["config"]["batch_size"] == 1600
+    assert saved["env"] == "fetchreach-dense" and saved["config"]["batch_size"] == batch
     assert any((p.out / "tb").iterdir())
     assert json.loads((p.out / "run.json").read_text()) == {"run": p.run}
     agent = Agent(13, 4)
