@@ -39,6 +39,10 @@ def experiment(
     levels: str = typer.Option(
         "", help="also report the transitions to each of these returns, e.g. 250,300"
     ),
+    eval_episodes: int = typer.Option(
+        0, min=0, help="also play every run's final policy on N fixed episodes (0: off)"
+    ),
+    eval_seed: int = typer.Option(5000, help="seed of the first fixed episode (then +1, ...)"),
 ) -> None:
     """Run PPO-10, PPO-30 and PPO-replay for several seeds; write curves.png and results.md."""
     from ppor.experiments.report import write_report
@@ -61,7 +65,9 @@ def experiment(
         level_list = [float(x) for x in levels.split(",") if x.strip()]
     except ValueError:
         raise PporError(f"--levels takes returns like 250,300, got {levels!r}") from None
-    _, md = write_report(out, vs, ss, steps, at_steps, threshold, reference, level_list)
+    _, md = write_report(
+        out, vs, ss, steps, at_steps, threshold, reference, level_list, eval_episodes, eval_seed
+    )
     print(md)
     print(f"curves: {out / 'curves.png'}  table: {out / 'results.md'}")
 

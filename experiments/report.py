@@ -308,9 +308,18 @@ def plot_runs(out: Path, variants: list[str], seeds: list[int], steps: int, path
 def write_report(
     out: Path, variants: list[str], seeds: list[int], steps: int, at: list[int],
     threshold: float | None, reference: str | None = None, levels: list[float] | None = None,
+    eval_episodes: int = 0, eval_seed: int = 5000,
 ) -> tuple[dict, str]:  # fmt: skip
+    """results.json, results.md and the two plots; with ``eval_episodes``, also every run's
+    final policy on that many fixed episodes (experiments/final_eval.py)."""
     table = summarise(out, variants, seeds, at, threshold, reference, steps, levels)
     md = markdown(table, at)
+    if eval_episodes:
+        from ppor.experiments.final_eval import final_markdown, summarise_final
+
+        final = summarise_final(out, variants, seeds, table["reference"], eval_episodes, eval_seed)
+        table["final_eval"] = final
+        md += final_markdown(final)
     (out / "results.json").write_text(json_text(table) + "\n")
     (out / "results.md").write_text(md)
     plot(out, variants, seeds, steps, out / "curves.png")

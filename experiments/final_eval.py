@@ -1,0 +1,126 @@
+"""``ppor experiment --eval-episodes N``: every run's final policy on one fixed set of episodes.
+
+A training curve's last point is the mean of the last 100 training episodes, whose goals
+come from the env's seed: runs of different variants with the same seed meet the same goals
+in the same order, and on UR5-sim one policy's episode returns spread by about 100, so "the
+return at 150k" moves with the goals drawn (docs/results/replay-ratio-study.md, "The late
+decline"). Here each run's final checkpoint plays the same N episodes (episode seeds
+``seed .. seed+N-1``), stochastic and deterministic, and variants are compared episode by
+episode against the reference: the difference of two policies on the same goals, with its
+standard error.
+
+Each run's result is kept in its folder (``final-eval-<episodes>-<seed>.json``), tied to
+the checkpoint it read (size and mtime), so a repeated command evaluates only what changed.
+SB3 peers keep no ppor checkpoint; they are listed as not evaluated.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ppor.errors import PporError
+from ppor.finite_json import json_text
+
+MODES = ("stochastic", "deterministic")
+
+
+def _stamp(folder: Path) -> dict | None:
+    ckpt = folder / "checkpoint.pt"
+    if not ckpt.is_file():
+        return None
+    st = ckpt.stat()
+    return {"checkpoint_bytes": st.st_size, "checkpoint_mtime_ns": st.st_mtime_ns}
+
+
+def evaluate_final(folder: Path, episodes: int, seed: int) -> dict[str, list[float]] | None:
+    """The run's per-episode returns in each mode, or None where it has no ppor checkpoint."""
+    from ppor.experiments.evaluate import evaluate
+
+    stamp = _stamp(folder)
+    if stamp is None:
+        return None
+    cache = folder / f"final-eval-{episodes}-{seed}.json"
+    if cache.is_file():
+        saved = json.loads(cache.read_text())
+        if saved.get("stamp") == stamp:
+            return saved["returns"]
+    returns = {
+        mode: evaluate(folder, episodes, deterministic=mode == "deterministic", seed=seed).returns
+        for mode in MODES
+    }
+    body = {"episodes": episodes, "seed": seed, "stamp": stamp, "returns": returns}
+    cache.write_text(json_text(body) + "\n")
+    return returns
+
+
+def summarise_final(
+    out: Path, variants: list[str], seeds: list[int], reference: str, episodes: int, seed: int
+) -> dict:
+    """Per variant and mode: each seed's mean over the episodes, their mean and std, and the
+    per-episode difference from the reference on the same seed and episodes."""
+    if episodes < 1:
+        raise PporError(f"--eval-episodes must be >= 1, got {episodes}")
+    got = {
+        v: {s: evaluate_final(out / f"{v}-s{s}", episodes, seed) for s in seeds} for v in variants
+    }
+    table: dict = {"episodes": episodes, "seed": seed, "reference": reference, "variants": {}}
+    for v in variants:
+        runs = {s: r for s, r in got[v].items() if r is not None}
+        entry: dict = {"seeds": sorted(runs), "not_evaluated": sorted(set(seeds) - set(runs))}
+        for mode in MODES:
+            per_seed = [float(np.mean(runs[s][mode])) for s in sorted(runs)]
+            ref_runs = got.get(reference, {})
+            diffs = [
+                np.asarray(runs[s][mode]) - np.asarray(ref_runs[s][mode])
+                for s in sorted(runs)
+                if ref_runs.get(s) is not None
+            ]
+            d = np.concatenate(diffs) if diffs else np.array([])
+            se = float(d.std(ddof=1) / np.sqrt(d.size)) if d.size > 1 else math.nan
+            entry[mode] = {
+                "per_seed": per_seed,
+                "mean": float(np.mean(per_seed)) if per_seed else math.nan,
+                "std": float(np.std(per_seed, ddof=1)) if len(per_seed) > 1 else math.nan,
+                "vs_reference": float(d.mean()) if d.size else math.nan,
+                "vs_reference_se": se,
+                "pairs": int(d.size),
+            }
+        table["variants"][v] = entry
+    return table
+
+
+def _num(x: float, digits: int = 2) -> str:
+    return "–" if not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def final_markdown(table: dict) -> str:
+    """The report's section: one row per variant."""
+    ref = table["reference"]
+    lines = [
+        "",
+        f"Final policies on {table['episodes']} fixed episodes (episode seeds {table['seed']}"
+        f"..{table['seed'] + table['episodes'] - 1}, the same for every run); the difference "
+        f"from {ref} is per episode on the same seed and episodes (± its standard error):",
+        "",
+        "| variant | stochastic, per seed | mean ± std | vs reference | deterministic mean ± std "
+        "| vs reference |",
+        "|---|---|---|---|---|---|",
+    ]
+    for v, e in table["variants"].items():
+        if not e["seeds"]:
+            lines.append(f"| {v} | not evaluated (no ppor checkpoint) | – | – | – | – |")
+            continue
+        sto, det = e["stochastic"], e["deterministic"]
+        cells = [
+            ", ".join(_num(x, 1) for x in sto["per_seed"]),
+            f"{_num(sto['mean'])} ± {_num(sto['std'])}",
+            f"{_num(sto['vs_reference'])} ± {_num(sto['vs_reference_se'])}",
+            f"{_num(det['mean'])} ± {_num(det['std'])}",
+            f"{_num(det['vs_reference'])} ± {_num(det['vs_reference_se'])}",
+        ]
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
