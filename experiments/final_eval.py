@@ -36,6 +36,18 @@ def _stamp(folder: Path) -> dict | None:
     return {"checkpoint_bytes": st.st_size, "checkpoint_mtime_ns": st.st_mtime_ns}
 
 
+def _kept_returns(cache: Path, stamp: dict) -> dict[str, list[float]] | None:
+    """A kept result of the same checkpoint; a missing, stale or unreadable file is None (it
+    is only a cache: the run is evaluated again and the file rewritten)."""
+    try:
+        saved = json.loads(cache.read_text())
+        returns = saved["returns"]
+        ok = saved["stamp"] == stamp and all(isinstance(returns[m], list) for m in MODES)
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return returns if ok else None
+
+
 def evaluate_final(folder: Path, episodes: int, seed: int) -> dict[str, list[float]] | None:
     """The run's per-episode returns in each mode, or None where it has no ppor checkpoint."""
     from ppor.experiments.evaluate import evaluate
@@ -44,10 +56,9 @@ def evaluate_final(folder: Path, episodes: int, seed: int) -> dict[str, list[flo
     if stamp is None:
         return None
     cache = folder / f"final-eval-{episodes}-{seed}.json"
-    if cache.is_file():
-        saved = json.loads(cache.read_text())
-        if saved.get("stamp") == stamp:
-            return saved["returns"]
+    kept = _kept_returns(cache, stamp)
+    if kept is not None:
+        return kept
     returns = {
         mode: evaluate(folder, episodes, deterministic=mode == "deterministic", seed=seed).returns
         for mode in MODES
@@ -68,12 +79,12 @@ def summarise_final(
         v: {s: evaluate_final(out / f"{v}-s{s}", episodes, seed) for s in seeds} for v in variants
     }
     table: dict = {"episodes": episodes, "seed": seed, "reference": reference, "variants": {}}
+    ref_runs = got.get(reference, {})
     for v in variants:
         runs = {s: r for s, r in got[v].items() if r is not None}
         entry: dict = {"seeds": sorted(runs), "not_evaluated": sorted(set(seeds) - set(runs))}
         for mode in MODES:
             per_seed = [float(np.mean(runs[s][mode])) for s in sorted(runs)]
-            ref_runs = got.get(reference, {})
             diffs = [
                 np.asarray(runs[s][mode]) - np.asarray(ref_runs[s][mode])
                 for s in sorted(runs)

@@ -68,6 +68,9 @@ def test_a_kept_result_is_reused_until_its_checkpoint_changes(experiment: Path) 
     st = ckpt.stat()
     os.utime(ckpt, ns=(st.st_atime_ns, st.st_mtime_ns + 1_000_000_000))
     assert evaluate_final(folder, 2, 11) == first
+    cache.write_text('{"stamp": ')  # a cut-off file, e.g. after a full disk: evaluated again
+    assert evaluate_final(folder, 2, 11) == first
+    assert json.loads(cache.read_text())["returns"] == first
 
 
 def test_experiment_report_only_adds_the_final_policies(experiment: Path) -> None:
