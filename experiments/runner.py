@@ -16,6 +16,7 @@ from pathlib import Path
 
 from ppor.errors import PporError
 from ppor.experiments.peers import PEERS, require_sb3
+from ppor.learner.presets import preset_family
 
 # Base variant -> the preset of each env family ("fetch-" or "ur5-" + this).
 VARIANT_PRESETS = {
@@ -77,8 +78,7 @@ class RunPlan:
 def preset_for(env: str, variant: str) -> str:
     if variant not in VARIANT_PRESETS:
         raise PporError(f"unknown experiment variant {variant!r} (choose from {', '.join(BASES)})")
-    family = "ur5" if env.startswith("ur5") else "fetch"
-    return f"{family}-{VARIANT_PRESETS[variant]}"
+    return f"{preset_family(env)}-{VARIANT_PRESETS[variant]}"
 
 
 def check_variant(env: str, v: VariantSpec) -> None:

@@ -257,11 +257,16 @@ for _family in ("fetch", "ur5"):
 DEFAULT_REPLAY = "replay-b800-tv-g97"  # the default replay preset, after the family's prefix
 
 
+def preset_family(env: str) -> str:
+    """The presets' prefix for an env: UR5 tasks take Table II's ``ur5-``, every other env
+    Table I's ``fetch-``."""
+    return "ur5" if env.startswith("ur5") else "fetch"
+
+
 def default_preset(env: str, variant: str) -> str:
-    """The preset for an env family and variant when none is named: the paper's PPO-10 for
-    ``ppo``, the replay-ratio study's for ``replay`` (UR5 tasks take the ``ur5-`` family,
-    every other env the ``fetch-`` one)."""
-    family = "ur5" if env.startswith("ur5") else "fetch"
+    """The preset for an env and variant when none is named: the paper's PPO-10 for ``ppo``,
+    the replay-ratio study's for ``replay``."""
+    family = preset_family(env)
     return f"{family}-ppo10" if variant == "ppo" else f"{family}-{DEFAULT_REPLAY}"
 
 
