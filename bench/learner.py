@@ -181,11 +181,12 @@ def command(
     if family is not None:
         costs = iteration_costs(family, max(1, repeats // 2))
         payload["iteration_s"] = costs
-        per_k = {n: 1000 * t / get_preset(n).batch_size for n, t in costs.items()}
+        batch = {n: get_preset(n).batch_size for n in costs}
+        per_k = {n: 1000 * t / batch[n] for n, t in costs.items()}
         payload["learner_s_per_1000_transitions"] = per_k
         ppo30 = f"{family}-ppo30"
         for name, t in costs.items():
-            rows.append((f"whole iteration, {name} (batch {get_preset(name).batch_size})",
+            rows.append((f"whole iteration, {name} (batch {batch[name]})",
                          f"{t:.2f} s  ({t / costs[ppo30]:.2f}× PPO-30); "
                          f"{per_k[name]:.2f} s per 1000 transitions "
                          f"({per_k[name] / per_k[ppo30]:.2f}×)"))  # fmt: skip
