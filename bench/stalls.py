@@ -49,20 +49,20 @@ def attribute(
 ) -> tuple[list[Event], list[tuple[Event, Event]]]:
     """Split ``events`` into (own, host): a host event comes with the probe stall it met.
 
-    Two intervals coincide when they overlap once each is widened by ``window_ns``.
+    Two intervals coincide when they overlap once each is widened by ``window_ns``. Where
+    several probe stalls meet one event, the evidence is the longest: a loaded machine
+    also gives the probe small stalls near a big one, and the first of them in time would
+    show a 3 ms stall as the cause of a 55 ms one.
     """
     own: list[Event] = []
     host: list[tuple[Event, Event]] = []
     for ev in events:
         s, d = ev
-        hit = next(
-            (p for p in stalls if p[0] - window_ns <= s + d and s - window_ns <= p[0] + p[1]),
-            None,
-        )
-        if hit is None:
+        hits = [p for p in stalls if p[0] - window_ns <= s + d and s - window_ns <= p[0] + p[1]]
+        if not hits:
             own.append(ev)
         else:
-            host.append((ev, hit))
+            host.append((ev, max(hits, key=lambda p: p[1])))
     return own, host
 
 

@@ -40,6 +40,9 @@ def test_a_stall_seen_by_both_is_host_and_one_seen_only_by_the_loop_is_own() -> 
     assert [e for e, _ in host] == [events[0], events[1]]
     assert host[0][1] == probe[0]
     assert attribute(events, []) == (events, [])
+    # a small probe stall just before the big one is not the evidence for the big one
+    own, host = attribute([(1010 * MS, 70 * MS)], [(1003 * MS, 3 * MS), *probe])
+    assert host == [((1010 * MS, 70 * MS), probe[0])]
 
 
 def test_a_stall_met_only_by_the_loop_cores_steal_is_host_with_that_evidence() -> None:
