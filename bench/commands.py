@@ -123,10 +123,14 @@ def bench_safety(
 ) -> None:
     """A bad policy (random, extreme, NaN, bang-bang, saturated actions) through the actor's
     loop on the simulated arm and through the emulator: box excess, joint speed, command gaps,
-    faults. The link path runs in real time: 10,000 steps take about 13 minutes."""
+    faults. The link path runs in real time: 10,000 steps take about 13 minutes. Exits 1
+    when a safety limit is broken or a command gap is over its limit."""
     from ppor.bench.safety import render, run_safety_bench
 
-    render(run_safety_bench(steps, tuple(path), seed), as_json)
+    result = run_safety_bench(steps, tuple(path), seed)
+    render(result, as_json)
+    if not result["pass"]:
+        raise typer.Exit(1)
 
 
 def register(bench: typer.Typer) -> None:

@@ -16,9 +16,13 @@ Per path and action kind it reports the worst box excess of the flange, the fast
 against ``speed_max``, the commands the arm received, the longest time without a command
 under a non-zero speedj (what starves a controller), the non-finite actions the loop
 replaced (and any that still reached the env), and protective stops and link faults.
-Pass: excess <= 1 cm; the joints' commanded (``qd_target``) and actual (``qd_actual``)
-speeds <= speed_max; no gap over the limit (sim: one 40 ms step, the reacher's command
-period; link: 16 ms, two ticks); no fault; no non-finite action at the env. Gaps and
+Two verdicts, and the bench passes on both. ``safe``: excess <= 1 cm; the joints'
+commanded (``qd_target``) and actual (``qd_actual``) speeds <= speed_max; no fault; no
+protective stop; no non-finite action at the env. ``on_time``: no gap over the limit (sim:
+one 40 ms step, the reacher's command period; link: 16 ms, two ticks). They are apart
+because they answer to different things: ``safe`` is the code's alone, and the test suite
+asserts it on a loaded machine; on the link path ``on_time`` also rests on how fast the
+host wakes three processes up, so that millisecond promise is this bench's. Gaps and
 faults while the emulator's own clock was late (its process stalled: a tick over 12 ms
 after the one before, or a state-packet gap over 12 ms) are counted apart as ``arm_late``:
 a host's stall, which no controller has. The reset's movej, which by design no safety rule
@@ -154,15 +158,18 @@ def _campaign(
 def _summary(path: str, rows: list[dict[str, Any]], sink: EncodingSink, wall: float) -> dict:
     gap_limit_ms = 1e3 * GAP_LIMIT_S[path]
     for r in rows:
-        r["pass"] = bool(
+        r["safe"] = bool(
             r["box_excess_m"] <= BOX_LIMIT_M
             and r["target_speed_ratio"] <= SPEED_LIMIT + SPEED_ROUNDING
             and r["speed_ratio"] <= SPEED_LIMIT + SPEED_ROUNDING
             and r["reset_speed_ratio"] <= SPEED_LIMIT + SPEED_ROUNDING
-            and r["max_gap_ms"] <= gap_limit_ms
             and r["faults"] == 0
             and r["non_finite_at_env"] == 0
         )
+        r["on_time"] = bool(r["max_gap_ms"] <= gap_limit_ms)
+        r["pass"] = r["safe"] and r["on_time"]
+    safe = all(r["safe"] for r in rows) and sink.encode_errors == 0
+    on_time = all(r["on_time"] for r in rows)
     total = {
         "steps": sum(r["steps"] for r in rows),
         **{k: max(r[k] for r in rows) for k in ("box_excess_m", "speed_ratio",
@@ -180,7 +187,9 @@ def _summary(path: str, rows: list[dict[str, Any]], sink: EncodingSink, wall: fl
         "total": total,
         "rows_recorded": sink.rows,
         "chunk_encode_errors": sink.encode_errors,
-        "pass": all(r["pass"] for r in rows) and sink.encode_errors == 0,
+        "safe": safe,
+        "on_time": on_time,
+        "pass": safe and on_time,
         "wall_s": round(wall, 1),
     }
 
@@ -290,7 +299,8 @@ def run_link(steps: int, seed: int = 0, firmware: str | tuple[int, ...] = "3.5")
     out["emulator_late_ticks"] = emulator["late_ticks"]
     # the link's own promise: each command within this long of the packet it answers
     out["link_response_ms"] = emulator["response_ms"]
-    out["pass"] = out["pass"] and not emulator["pstop_reasons"]
+    out["safe"] = out["safe"] and not emulator["pstop_reasons"]
+    out["pass"] = out["safe"] and out["on_time"]
     return out
 
 
@@ -313,6 +323,8 @@ def run_safety_bench(steps: int, paths: tuple[str, ...] = PATHS, seed: int = 0) 
             "gap_ms": {p: 1e3 * GAP_LIMIT_S[p] for p in paths},
         },
         "paths": results,
+        "safe": all(r["safe"] for r in results.values()),
+        "on_time": all(r["on_time"] for r in results.values()),
         "pass": all(r["pass"] for r in results.values()),
     }
 
@@ -361,4 +373,9 @@ def render(result: dict[str, Any], as_json: bool) -> None:
             f"p99 {resp['p99']:.2f} ms, max {resp['max']:.2f} ms; the emulator's longest "
             f"packet gap {link['emulator_packet_gap_max_ms']:.1f} ms"
         )
-    print("pass" if result["pass"] else "FAIL")
+    if result["pass"]:
+        print("pass")
+    else:
+        why = [] if result["safe"] else ["a safety limit was broken"]
+        why += [] if result["on_time"] else ["a command gap over the limit (`max gap ms`)"]
+        print(f"FAIL: {'; '.join(why)}")

@@ -89,32 +89,47 @@ def test_the_monitor_sees_an_unguarded_arm_leave_the_box_and_starve() -> None:
     assert speed["target_speed_ratio"] == pytest.approx(1.0)
 
 
-def _assert_safe(result: dict, path: str) -> None:
+def _assert_safe(result: dict) -> None:
+    """Every safety promise of the campaign. Its command gaps are timing, held apart."""
     assert {r["kind"] for r in result["kinds"]} == set(KINDS)
     for r in result["kinds"]:
         assert r["box_excess_m"] <= BOX_LIMIT_M, r
         assert r["target_speed_ratio"] <= 1.0 + 1e-12, r  # what the controller is told
         assert r["speed_ratio"] <= 1.0 + 1e-9, r  # what the joints did
         assert r["reset_speed_ratio"] <= 1.0 + 1e-9, r  # to reset_speed_limit
-        assert r["max_gap_ms"] <= 1e3 * GAP_LIMIT_S[path], r
         assert r["faults"] == 0 and r["non_finite_at_env"] == 0, r
+        assert r["safe"], r
     rows = {r["kind"]: r for r in result["kinds"]}
     assert rows["nan"]["non_finite_replaced"] == rows["nan"]["steps"]
     assert rows["extreme"]["non_finite_replaced"] > 0
     assert sum(r["safety_overrides"] for r in result["kinds"]) > 100  # the walls were hit
-    assert result["chunk_encode_errors"] == 0 and result["pass"]
+    assert result["chunk_encode_errors"] == 0 and result["safe"]
 
 
 def test_campaign_on_the_simulated_arm() -> None:
-    _assert_safe(run_sim(1300, seed=3), "sim")
+    result = run_sim(1300, seed=3)
+    _assert_safe(result)
+    # the fast clock is the controller's own time, so here the gap limit is exact
+    assert all(r["max_gap_ms"] <= 1e3 * GAP_LIMIT_S["sim"] for r in result["kinds"])
+    assert result["on_time"] and result["pass"]
 
 
 @pytest.mark.slow
 def test_campaign_through_the_emulator() -> None:
-    """1,300 steps in real time through the link process and TCP: about 100 s."""
+    """1,300 steps in real time through the link process and TCP: about 100 s.
+
+    The safety promises, asserted here, are the code's. The 16 ms gap limit also rests on
+    how fast this host wakes the emulator, the link and the emulator's reader (it has varied
+    by more than the limit within an hour, docs/results/checks.md), so that millisecond
+    bound is ``ppor bench safety``'s verdict ``on_time``, and this test checks only that the
+    link kept the stream going: a speedj answered most of the arm's 8 ms packets."""
     result = run_link(1300, seed=4)
-    _assert_safe(result, "link")
+    _assert_safe(result)
     assert result["emulator_pstops"] == []
+    for r in result["kinds"]:  # 5 packets per 40 ms step; a starved stream has far fewer
+        assert r["commands"] >= 4 * r["steps"], r
+        # the gaps were measured (under a non-zero speedj: the NaN kind's safe action is 0)
+        assert r["max_gap_ms"] > 0.0 or r["kind"] == "nan", r
 
 
 def test_a_gap_while_the_arms_own_clock_is_late_is_kept_apart() -> None:
@@ -282,3 +297,31 @@ def test_the_link_process_reports_its_hold_ups_by_the_host() -> None:
             env.close()
     assert isinstance(waits, list)
     assert all(w > 0.001 and t > 0 for t, w in waits)
+
+
+def test_a_gap_over_the_limit_fails_the_bench_on_time_but_not_safe() -> None:
+    """The campaign test asserts ``safe``; ``ppor bench safety`` still fails on a gap."""
+    from ppor.bench.safety import _summary
+
+    def row(**over: float) -> dict:
+        base = {"kind": "random", "steps": 10, "box_excess_m": 0.0, "target_speed_ratio": 0.5,
+                "speed_ratio": 0.5, "reset_speed_ratio": 0.5, "max_gap_ms": 8.0, "faults": 0,
+                "non_finite_at_env": 0}  # fmt: skip
+        return {**base, **over}
+
+    def verdicts(r: dict) -> tuple[bool, bool, bool]:
+        rows = [{**r, "kind": k} for k in KINDS]
+        for k in ("max_gap_arm_late_ms", "max_gap_host_ms", "tick_interval_max_ms",
+                  "reset_box_excess_m", "commands", "gaps_over_limit", "gaps_over_limit_arm_late",
+                  "gaps_over_limit_host", "non_finite_replaced", "clipped", "safety_overrides",
+                  "faults_arm_late"):  # fmt: skip
+            for x in rows:
+                x.setdefault(k, 0)
+        out = _summary("link", rows, EncodingSink(), 1.0)
+        return out["safe"], out["on_time"], out["pass"]
+
+    assert verdicts(row()) == (True, True, True)
+    assert verdicts(row(max_gap_ms=16.5)) == (True, False, False)
+    assert verdicts(row(box_excess_m=0.02)) == (False, True, False)
+    assert verdicts(row(faults=1)) == (False, True, False)
+    assert verdicts(row(speed_ratio=1.01)) == (False, True, False)
