@@ -34,11 +34,13 @@ def train(
     resume: bool = False,
     threads: int = 1,
     progress: bool = False,
+    keep_every: int | None = None,
     **knobs: Any,
 ) -> Path:
     """Train in this process (serial mode) and return the run folder. ``knobs`` are the
     learner flags of ``ppor train`` by their Python names: ``lr=1e-4``, ``off_minibatches=4``,
-    ``vf_clip="off"``, ``hidden=(256, 256)`` for SAC. An unknown name is refused."""
+    ``vf_clip="off"``, ``hidden=(256, 256)`` for SAC. An unknown name is refused.
+    ``keep_every``: ``ppor train --keep-every``."""
     from ppor.learner.commands import run_training
     from ppor.learner.knobs import KNOBS, SAC_KNOBS
 
@@ -50,7 +52,7 @@ def train(
              for k, v in knobs.items()}  # fmt: skip
     folder, _ = run_training(
         env, variant, steps, seed, Path(out) if out else None, preset, resume, threads,
-        not progress, given,
+        not progress, given, keep_every,
     )  # fmt: skip
     return folder
 

@@ -43,6 +43,12 @@ def experiment(
         0, min=0, help="also play every run's final policy on N fixed episodes (0: off)"
     ),
     eval_seed: int = typer.Option(5000, help="seed of the first fixed episode (then +1, ...)"),
+    keep_every: int = typer.Option(
+        0,
+        min=0,
+        help="ppor runs keep their policy every N transitions; with --eval-episodes, the "
+        "policies at --at play the fixed episodes too (0: off)",
+    ),
 ) -> None:
     """Run PPO-10, PPO-30 and PPO-replay for several seeds; write curves.png and results.md."""
     from ppor.experiments.report import write_report
@@ -60,7 +66,7 @@ def experiment(
             raise PporError(f"nothing to report: no run of {', '.join(vs)} in {out}")
     else:
         out.mkdir(parents=True, exist_ok=True)
-        run_all(env, specs, ss, steps, out, jobs)
+        run_all(env, specs, ss, steps, out, jobs, keep_every)
     try:
         level_list = [float(x) for x in levels.split(",") if x.strip()]
     except ValueError:
@@ -84,6 +90,9 @@ def eval_(
     height: int = typer.Option(240, min=16, help="video frame height (pixels)"),
     max_steps: int | None = typer.Option(None, min=1, help="cut each episode after N steps"),
     json_out: bool = typer.Option(False, "--json", help="print one JSON line instead"),
+    policy_at: int | None = typer.Option(
+        None, min=0, help="the policy the run kept at N transitions (ppor train --keep-every)"
+    ),
 ) -> None:
     """Run a trained policy for some episodes: mean return, success rate, optional video."""
     from ppor.experiments.evaluate import ensure_offscreen_gl
@@ -92,7 +101,7 @@ def eval_(
     from ppor.experiments.evaluate import evaluate
     from ppor.finite_json import json_line
 
-    res = evaluate(run, episodes, deterministic, seed, video, width, height, max_steps)
+    res = evaluate(run, episodes, deterministic, seed, video, width, height, max_steps, policy_at)
     print(json_line(res.to_dict()) if json_out else res.summary())
 
 

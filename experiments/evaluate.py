@@ -6,6 +6,10 @@ Contract:
   and ``checkpoint.pt``) or service (``ppor learner``: ``learner.pt`` with ``agent`` and
   ``config``, and ``config.json`` naming the ``env``). :func:`load_run` reads either; the
   PPOConfig comes from ``config.json["config"]``, else from the checkpoint's ``config``.
+- A run trained with ``--keep-every`` also keeps its policy in ``policies/steps-N.pt`` each
+  time it passes a multiple of that many transitions. ``policy_at=N`` evaluates the first
+  kept policy at or after N transitions (``EvalResult.policy_steps`` says which) instead of
+  the final checkpoint, with the run's own config.
 - :func:`evaluate` runs fresh episodes seeded ``seed, seed + 1, ...``: actions are sampled
   from the policy (``deterministic``: its mean) and clipped to the env's box as in training.
   An episode ends when the env ends it, or after ``max_steps`` steps when that is given.
@@ -64,10 +68,28 @@ class LoadedRun:
     config: dict[str, Any]
     agent_state: dict[str, Any]
     checkpoint: Path
+    policy_steps: int | None = None  # a kept policy's transitions; None: the final checkpoint
 
 
-def load_run(folder: Path) -> LoadedRun:
-    """Read a serial or service run folder (see the module doc); PporError on anything off."""
+def kept_policy_at(folder: Path, steps: int) -> tuple[int, Path]:
+    """The first policy ``folder`` kept at or after ``steps`` transitions, as (its
+    transitions, its file); PporError naming what was kept when there is none."""
+    from ppor.learner.serial import KEPT_POLICIES, kept_policies
+
+    kept = kept_policies(folder)
+    hit = next(((n, p) for n, p in kept if n >= steps), None)
+    if hit is None:
+        what = f"{kept[0][0]}..{kept[-1][0]}" if kept else "none (train it with --keep-every N)"
+        raise PporError(
+            f"no policy kept at or after {steps} transitions in {folder / KEPT_POLICIES} "
+            f"(kept: {what})"
+        )
+    return hit
+
+
+def load_run(folder: Path, policy_at: int | None = None) -> LoadedRun:
+    """Read a serial or service run folder (see the module doc); PporError on anything off.
+    With ``policy_at``, the weights are those of :func:`kept_policy_at`."""
     from ppor.learner.checkpoint import load_checkpoint
 
     if not folder.exists():
@@ -89,6 +111,9 @@ def load_run(folder: Path) -> LoadedRun:
     env = meta.get("env") if isinstance(meta, dict) else None
     if not isinstance(env, str) or not env:
         raise PporError(f"{cfg_path} does not name the run's env (no 'env' key)")
+    policy_steps = None
+    if policy_at is not None:
+        policy_steps, ckpt_path = kept_policy_at(folder, policy_at)
     state = load_checkpoint(ckpt_path)
     if not isinstance(state, dict) or not isinstance(state.get("agent"), dict):
         raise PporError(f"{ckpt_path} holds no agent weights (no 'agent' entry)")
@@ -97,7 +122,7 @@ def load_run(folder: Path) -> LoadedRun:
         config = state.get("config")
     if not isinstance(config, dict):
         raise PporError(f"neither {cfg_path} nor {ckpt_path} holds the run's config")
-    return LoadedRun(folder, env, config, state["agent"], ckpt_path)
+    return LoadedRun(folder, env, config, state["agent"], ckpt_path, policy_steps)
 
 
 def build_agent(run: LoadedRun, obs_dim: int, act_dim: int, action_space: Any = None) -> Any:
@@ -243,6 +268,7 @@ class EvalResult:
     height: int | None = None
     render_s: float = 0.0
     wall_s: float = 0.0
+    policy_steps: int | None = None  # a kept policy's transitions; None: the final checkpoint
 
     @property
     def mean_return(self) -> float:
@@ -280,6 +306,7 @@ class EvalResult:
             "height": self.height,
             "render_ms_per_frame": self.render_ms_per_frame,
             "wall_s": self.wall_s,
+            "policy_steps": self.policy_steps,
         }
         return _finite(d)
 
@@ -288,7 +315,8 @@ class EvalResult:
         policy = "deterministic" if self.deterministic else "stochastic"
         rate = self.success_rate
         parts = [
-            f"eval {self.run} env={self.env} policy={policy} seed={self.seed}:",
+            f"eval {self.run}{'' if self.policy_steps is None else f' at {self.policy_steps}'}"
+            f" env={self.env} policy={policy} seed={self.seed}:",
             f"return {self.mean_return:.3f} ± {self.std_return:.3f}",
             f"success {'n/a' if rate is None else f'{rate:.2f}'}",
             f"episodes {len(self.returns)}",
@@ -411,8 +439,10 @@ def evaluate(
     width: int = 320,
     height: int = 240,
     max_steps: int | None = None,
+    policy_at: int | None = None,
 ) -> EvalResult:
-    """Run ``episodes`` episodes of the run's policy (see the module doc for the rules)."""
+    """Run ``episodes`` episodes of the run's policy (see the module doc for the rules);
+    with ``policy_at``, of the policy it kept at that many transitions."""
     if episodes < 1:
         raise PporError("--episodes must be >= 1")
     if max_steps is not None and max_steps < 1:
@@ -421,13 +451,14 @@ def evaluate(
         raise PporError(f"--width and --height must be >= 1, got {width}x{height}")
     if video is not None:
         check_video_path(video)
-    run = load_run(folder)
+    run = load_run(folder, policy_at)
     _import_mujoco()
     import torch
 
     torch.set_num_threads(1)  # one observation at a time: threads only add overhead
     env = make_eval_env(run.env, seed, video is not None, width, height)
     res = EvalResult(str(folder), run.env, deterministic, seed)
+    res.policy_steps = run.policy_steps
     writer: VideoWriter | None = None
     t_start = time.perf_counter()
     try:

@@ -12,6 +12,14 @@ standard error.
 Each run's result is kept in its folder (``final-eval-<episodes>-<seed>.json``), tied to
 the checkpoint it read (size and mtime), so a repeated command evaluates only what changed.
 SB3 peers keep no ppor checkpoint; they are listed as not evaluated.
+
+Runs trained with ``--keep-every`` also kept their policy along the way. Then the same
+episodes are played (stochastic, as in training) by the first policy kept at or after each
+``--at`` step, and the report gives the transitions until the seeds' mean reaches each
+``--levels`` return on those episodes: the training curve's reading without its two
+blurs, the goals drawn and the 100-episode window (on UR5-sim 10k transitions, so the
+curve at N is the policies of N - 10k to N). Kept in ``kept-eval-<episodes>-<seed>.json``,
+each policy tied to its own file.
 """
 
 from __future__ import annotations
@@ -29,10 +37,13 @@ MODES = ("stochastic", "deterministic")
 
 
 def _stamp(folder: Path) -> dict | None:
-    ckpt = folder / "checkpoint.pt"
-    if not ckpt.is_file():
+    return _file_stamp(folder / "checkpoint.pt")
+
+
+def _file_stamp(path: Path) -> dict | None:
+    if not path.is_file():
         return None
-    st = ckpt.stat()
+    st = path.stat()
     return {"checkpoint_bytes": st.st_size, "checkpoint_mtime_ns": st.st_mtime_ns}
 
 
@@ -134,4 +145,110 @@ def final_markdown(table: dict) -> str:
             f"{_num(det['vs_reference'])} ± {_num(det['vs_reference_se'])}",
         ]
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _kept_cache(cache: Path) -> dict:
+    try:
+        saved = json.loads(cache.read_text())
+        return saved["policies"] if isinstance(saved["policies"], dict) else {}
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+
+
+def evaluate_kept(folder: Path, at: list[int], episodes: int, seed: int) -> dict[int, dict]:
+    """Per ``at`` step that the run kept a policy for (the first at or after it): that
+    policy's transitions and its stochastic per-episode returns. Empty where none was kept."""
+    from ppor.experiments.evaluate import evaluate, kept_policy_at
+
+    cache = folder / f"kept-eval-{episodes}-{seed}.json"
+    kept = _kept_cache(cache)
+    out: dict[int, dict] = {}
+    changed = False
+    for step in at:
+        try:
+            n, path = kept_policy_at(folder, step)
+        except PporError:
+            continue  # nothing kept that late (or at all): this step is not evaluated
+        stamp, entry = _file_stamp(path), kept.get(str(n))
+        if not (isinstance(entry, dict) and entry.get("stamp") == stamp
+                and isinstance(entry.get("returns"), list)):  # fmt: skip
+            res = evaluate(folder, episodes, seed=seed, policy_at=n)
+            entry = kept[str(n)] = {"stamp": stamp, "returns": res.returns}
+            changed = True
+        out[step] = {"policy_steps": n, "returns": entry["returns"]}
+    if changed:
+        body = {"episodes": episodes, "seed": seed, "policies": kept}
+        cache.write_text(json_text(body) + "\n")
+    return out
+
+
+def summarise_kept(
+    out: Path, variants: list[str], seeds: list[int], at: list[int], levels: list[float],
+    episodes: int, seed: int,
+) -> dict:  # fmt: skip
+    """Per variant: at each ``at`` step the seeds' mean on the fixed episodes (and each
+    seed's, with the policy's own transitions), and per level the first ``at`` step where
+    that mean reaches it, and each seed's first."""
+    table: dict = {"episodes": episodes, "seed": seed, "at": at, "levels": levels,
+                   "variants": {}}  # fmt: skip
+    for v in variants:
+        runs = {s: evaluate_kept(out / f"{v}-s{s}", at, episodes, seed) for s in seeds}
+        runs = {s: r for s, r in runs.items() if r}
+        if not runs:
+            continue
+        rows = []
+        for step in at:
+            per_seed = {s: float(np.mean(r[step]["returns"])) for s, r in runs.items()
+                        if step in r}  # fmt: skip
+            rows.append({
+                "at": step,
+                "per_seed": per_seed,
+                "policy_steps": {s: r[step]["policy_steps"] for s, r in runs.items() if step in r},
+                # the mean only where every seed has a policy: a partial mean is not the curve
+                "mean": float(np.mean(list(per_seed.values())))
+                if len(per_seed) == len(runs) else math.nan,
+            })  # fmt: skip
+        reach = {}
+        for level in levels:
+            curve = next((r["at"] for r in rows if r["mean"] >= level), math.nan)
+            each = [next((r["at"] for r in rows if r["per_seed"].get(s, -math.inf) >= level),
+                         math.nan) for s in sorted(runs)]  # fmt: skip
+            reach[f"{level:g}"] = {"curve": curve, "per_seed": each}
+        table["variants"][v] = {"seeds": sorted(runs), "rows": rows, "levels": reach}
+    return table
+
+
+def kept_markdown(table: dict) -> str:
+    """The report's section: the fixed-episode curve and the transitions to each level."""
+    if not table["variants"]:
+        return ""
+    at = table["at"]
+    lines = [
+        "",
+        f"Kept policies (`--keep-every`) on {table['episodes']} fixed episodes (episode seeds "
+        f"{table['seed']}..{table['seed'] + table['episodes'] - 1}, stochastic), the mean of "
+        "the seeds; each step's policy is the first kept at or after it:",
+        "",
+        "| variant | " + " | ".join(f"{s / 1000:g}k" for s in at) + " |",
+        "|---" * (len(at) + 1) + "|",
+    ]
+    for v, e in table["variants"].items():
+        lines.append(f"| {v} | " + " | ".join(_num(r["mean"], 1) for r in e["rows"]) + " |")
+    if table["levels"]:
+        head = [f"to {level:g}" for level in table["levels"]]
+        lines += ["", "Transitions until the seeds' mean on those episodes reaches a return "
+                  "(each seed's in brackets):", "",
+                  "| variant | " + " | ".join(head) + " |",
+                  "|---" * (len(head) + 1) + "|"]  # fmt: skip
+        for v, e in table["variants"].items():
+            cells = []
+            for level in table["levels"]:
+                st = e["levels"][f"{level:g}"]
+                each = ", ".join("–" if not math.isfinite(x) else f"{x / 1000:g}k"
+                                 for x in st["per_seed"])  # fmt: skip
+                first = st["curve"]
+                curve = f"{first / 1000:g}k" if math.isfinite(first) else "not reached"
+                cells.append(f"{curve} ({each})")
+            lines.append(f"| {v} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

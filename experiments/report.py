@@ -311,7 +311,8 @@ def write_report(
     eval_episodes: int = 0, eval_seed: int = 5000,
 ) -> tuple[dict, str]:  # fmt: skip
     """results.json, results.md and the two plots; with ``eval_episodes``, also every run's
-    final policy on that many fixed episodes (experiments/final_eval.py)."""
+    final policy on that many fixed episodes, and its kept policies at the ``at`` steps
+    (experiments/final_eval.py)."""
     table = summarise(out, variants, seeds, at, threshold, reference, steps, levels)
     md = markdown(table, at)
     if eval_episodes:
@@ -320,6 +321,12 @@ def write_report(
         final = summarise_final(out, variants, seeds, table["reference"], eval_episodes, eval_seed)
         table["final_eval"] = final
         md += final_markdown(final)
+        from ppor.experiments.final_eval import kept_markdown, summarise_kept
+
+        kept = summarise_kept(out, variants, seeds, at, levels or [], eval_episodes, eval_seed)
+        if kept["variants"]:
+            table["kept_eval"] = kept
+            md += kept_markdown(kept)
     (out / "results.json").write_text(json_text(table) + "\n")
     (out / "results.md").write_text(md)
     plot(out, variants, seeds, steps, out / "curves.png")

@@ -115,8 +115,9 @@ def _peer_command(plan: RunPlan, env: str, steps: int) -> list[str]:
     ]  # fmt: skip
 
 
-def run_one(plan: RunPlan, env: str, steps: int, log_dir: Path) -> int:
-    """Run (or resume, or skip) one training run; returns its exit code."""
+def run_one(plan: RunPlan, env: str, steps: int, log_dir: Path, keep_every: int = 0) -> int:
+    """Run (or resume, or skip) one training run; returns its exit code. ``keep_every``:
+    ``ppor train --keep-every`` (peers keep no policies)."""
     rows = read_progress(plan.folder)
     if rows and rows[-1]["steps"] >= steps:
         return 0
@@ -127,6 +128,8 @@ def run_one(plan: RunPlan, env: str, steps: int, log_dir: Path) -> int:
         "--preset", preset_for(env, plan.variant.base), "--steps", str(steps),
         "--seed", str(plan.seed), "--out", str(plan.folder), "--quiet", *plan.variant.extra,
     ]  # fmt: skip
+    if keep_every:
+        cmd += ["--keep-every", str(keep_every)]
     if (plan.folder / "checkpoint.pt").exists():
         cmd.append("--resume")
     return _run_logged(cmd, plan, log_dir)
@@ -140,13 +143,14 @@ def _run_logged(cmd: list[str], plan: RunPlan, log_dir: Path) -> int:
 
 
 def run_all(
-    env: str, variants: list[VariantSpec], seeds: list[int], steps: int, out: Path, jobs: int
-) -> list[RunPlan]:
+    env: str, variants: list[VariantSpec], seeds: list[int], steps: int, out: Path, jobs: int,
+    keep_every: int = 0,
+) -> list[RunPlan]:  # fmt: skip
     plans = [RunPlan(v, s, out / f"{v.label}-s{s}") for v in variants for s in seeds]
     for v in variants:
         check_variant(env, v)  # refuse bad names before starting anything
     with ThreadPoolExecutor(max_workers=jobs) as pool:
-        codes = list(pool.map(lambda p: run_one(p, env, steps, out / "logs"), plans))
+        codes = list(pool.map(lambda p: run_one(p, env, steps, out / "logs", keep_every), plans))
     failed = [f"{p.variant.label}-s{p.seed}" for p, c in zip(plans, codes, strict=True) if c]
     if failed:
         raise PporError(f"runs failed: {', '.join(failed)} (see {out / 'logs'})")

@@ -34,10 +34,16 @@ def train(
     ),
     threads: int = typer.Option(1, min=1, help="torch CPU threads"),
     quiet: bool = typer.Option(False, help="no progress bar"),
+    keep_every: int | None = typer.Option(
+        None,
+        min=0,
+        help="keep the policy in OUT/policies/ each time the run passes a multiple of N "
+        "transitions, for ppor eval --policy-at (default 0: off)",
+    ),
     knobs: dict | None = None,
 ) -> None:
     """Train in one process (serial mode, no Zenoh): PPO, PPO with Replay or SAC."""
-    run_training(env, variant, steps, seed, out, preset, resume, threads, quiet, knobs)
+    run_training(env, variant, steps, seed, out, preset, resume, threads, quiet, knobs, keep_every)
 
 
 def run_training(
@@ -51,22 +57,28 @@ def run_training(
     threads: int = 1,
     quiet: bool = False,
     knobs: dict | None = None,
+    keep_every: int | None = None,
 ) -> tuple[Path, list[dict]]:
     """What ``ppor train`` does (and ``ppor.train`` from Python): the run folder and its
-    progress rows. ``knobs``: the learner flags by name (``lr``, ``off_minibatches``, ...)."""
+    progress rows. ``knobs``: the learner flags by name (``lr``, ``off_minibatches``, ...).
+    ``keep_every`` is no hyper-parameter: a resumed run may start or stop keeping policies."""
     from ppor.learner.serial import RunSpec
 
+    if keep_every is not None and keep_every < 0:
+        raise PporError(f"--keep-every must be >= 0, got {keep_every}")
     if resume:
         if out is None:
             raise PporError("--resume needs --out: the run folder to continue")
         given = dict(env=env, variant=variant, seed=seed, preset=preset)
         spec = resumed_spec(Path(out), given, knobs or {}, steps)
+        if keep_every is not None:
+            spec = dataclasses.replace(spec, keep_every=keep_every)
     else:
         env = env or "fetchreach-dense"
         variant, name, cfg = build_train_config(env, variant, preset, knobs)
         seed = 0 if seed is None else seed
         out = Path(out) if out else Path("runs") / f"{env.replace(':', '_')}-{variant}-s{seed}"
-        spec = RunSpec(env, steps or 150_000, seed, str(out), cfg, name, threads)
+        spec = RunSpec(env, steps or 150_000, seed, str(out), cfg, name, threads, keep_every or 0)
     trainer = make_trainer(spec, resume=resume)
     return Path(spec.out), _run_with_progress(trainer, quiet)
 

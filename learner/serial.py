@@ -54,6 +54,8 @@ class RunSpec:
     config: LearnerConfig
     preset: str
     torch_threads: int = 1
+    # keep the policy each time the run passes a multiple of this many transitions (0: off)
+    keep_every: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -63,6 +65,7 @@ class RunSpec:
             "out": self.out,
             "preset": self.preset,
             "torch_threads": self.torch_threads,
+            "keep_every": self.keep_every,
             "config": self.config.to_dict(),
         }
 
@@ -77,11 +80,29 @@ class RunSpec:
             out=d["out"],
             preset=d["preset"],
             torch_threads=int(d.get("torch_threads", 1)),
+            keep_every=int(d.get("keep_every", 0)),
             config=config,
         )
 
 
 ProgressFn = Callable[[int, dict[str, float]], None]
+KEPT_POLICIES = "policies"  # the run folder's kept policies (``--keep-every``)
+
+
+def kept_policy_path(out: Path, steps: int) -> Path:
+    """Where a run keeps its policy after ``steps`` transitions."""
+    return out / KEPT_POLICIES / f"steps-{steps:09d}.pt"
+
+
+def kept_policies(out: Path) -> list[tuple[int, Path]]:
+    """A run's kept policies as (transitions, file), in order."""
+    found = []
+    for path in (out / KEPT_POLICIES).glob("steps-*.pt"):
+        try:
+            found.append((int(path.stem.removeprefix("steps-")), path))
+        except ValueError:
+            continue  # not a name keep_policy writes
+    return sorted(found)
 
 
 class SerialTrainer(ABC):
@@ -164,6 +185,16 @@ class SerialTrainer(ABC):
     def save(self) -> None:
         save_checkpoint(self.out / self.CHECKPOINT, self.state())
 
+    def keep_policy(self) -> Path:
+        """The policy as it is now, kept for evaluation at this transition count: the
+        agent's weights (its observation normaliser with them) and the run's spec only,
+        without the buffer or the optimiser, so a run can keep one per batch."""
+        steps = self.collector.total_steps
+        path = kept_policy_path(self.out, steps)
+        state = {"agent": self.agent.state_dict(), "steps": steps, "iteration": self.iteration}
+        save_checkpoint(path, {**state, "spec": self.spec.to_dict()})
+        return path
+
     # -- loop -------------------------------------------------------------------------------
     @abstractmethod
     def _next_chunk(self) -> int:
@@ -184,6 +215,7 @@ class SerialTrainer(ABC):
         with ProgressLog(self.out, self.iteration > 0, self.EXTRA_FIELDS) as log:
             while self.collector.total_steps < self.spec.total_steps:
                 t0 = time.perf_counter()
+                before = self.collector.total_steps
                 n = self._next_chunk()
                 if n == 0:
                     break
@@ -206,6 +238,9 @@ class SerialTrainer(ABC):
                 log.write(row)
                 rows.append(row)
                 self.save()
+                every = self.spec.keep_every
+                if every and self.collector.total_steps // every > before // every:
+                    self.keep_policy()
                 if progress is not None:
                     progress(self.collector.total_steps, row)
         self.wall_offset += time.perf_counter() - t_start
