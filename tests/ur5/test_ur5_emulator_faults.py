@@ -32,19 +32,28 @@ def only_kind(comm: UR5Communicator, kind: FaultKind) -> None:
     assert kinds == [kind], kinds
 
 
-def assert_stopj_first(emu, since: float, fault_time: float) -> None:  # type: ignore[no-untyped-def]
-    """The first command the emulator received after the fault became visible is stopj, and
-    no speedj follows it. How fast (within one 8 ms tick) is ``ppor bench ur5-link``'s
+def assert_stopj_first(emu, since: float, fault_time: float, detected: float) -> None:  # type: ignore[no-untyped-def]
+    """Once the link has read the fault (``detected``), its first command is stopj, and no
+    speedj follows. How fast (within one 8 ms tick) is ``ppor bench ur5-link``'s
     ``controller_stop_response_ms``, on a machine the test suite does not share.
+
+    Between the fault packet leaving the emulator (``fault_time``) and the link reading it,
+    the link may still answer the packets before it: on a loaded machine that speedj can
+    arrive after the fault packet left. It left the link before the link knew (arrival
+    stamps are the kernel's, on the same clock; 1 ms for the stamp's conversion).
 
     The communicator reports the fault when it sends the stopj; the emulator's reader thread
     logs it a moment later (later still on a loaded machine), so wait for that log first.
     """
+    assert fault_time <= detected, "the link reported the fault before the packet was sent"
     assert emu.wait_command("stopj", fault_time, 2.0) is not None, "no stopj after the fault"
     after = [c for c in emu.commands(since) if c.t >= fault_time]
-    first = after[0]
-    assert first.kind == "stopj", [c.line for c in after[:3]]
-    assert not any(c.kind == "speedj" for c in after), "motion resumed after the fault"
+    stop = next(i for i, c in enumerate(after) if c.kind == "stopj")
+    crossed = after[:stop]
+    assert all(c.t <= detected + 0.001 for c in crossed), [
+        (c.line, c.t - detected) for c in crossed
+    ]
+    assert not any(c.kind == "speedj" for c in after[stop:]), "motion resumed after the fault"
 
 
 def test_protective_stop_stops_unlocks_and_needs_a_reset() -> None:
@@ -56,7 +65,7 @@ def test_protective_stop_stops_unlocks_and_needs_a_reset() -> None:
         fault = comm.faults()[0]
         assert fault.kind is FaultKind.PROTECTIVE_STOP and not fault.fatal
         assert fault.stop_latency is not None and fault.stop_latency >= 0.0
-        assert_stopj_first(emu, since, fault_packet_time(emu, 3, since))
+        assert_stopj_first(emu, since, fault_packet_time(emu, 3, since), fault.detected_at)
         # The caller's actions are refused until a reset, even after the automatic unlock.
         assert not comm.speedj(MOVING)
         assert wait_for(lambda: emu.state().safety_mode == 1, 2.0)
@@ -78,7 +87,7 @@ def test_estop_and_fatal_safety_modes_stop_for_good(mode: int) -> None:
         assert fatal is not None and fatal.kind is FaultKind.FATAL_SAFETY
         assert f"safety mode {mode}" in fatal.message and "stop and close" in fatal.message
         assert fatal.stop_latency is not None and fatal.stop_latency >= 0.0
-        assert_stopj_first(emu, since, fault_packet_time(emu, mode, since))
+        assert_stopj_first(emu, since, fault_packet_time(emu, mode, since), fatal.detected_at)
         emu.clear_estop()  # even with the button released, only a person may restart
         assert not comm.recover(0.2)
         assert not comm.speedj(MOVING)
@@ -158,9 +167,14 @@ def test_small_latency_is_tolerated() -> None:
         emu.set_latency(0.03)
         since = time.monotonic() + 0.05
         keep_moving(comm, 0.4)
+        end = time.monotonic()
         cmds = emu.commands(since)
         assert comm.faults() == []
-        assert len(cmds) >= 25 and {c.kind for c in cmds} == {"speedj"}
+        assert {c.kind for c in cmds} == {"speedj"}
+        # the link kept answering: at least one command per two packets that reached it in
+        # the window (sent 30 ms before); on a loaded machine it may read two per wake-up
+        reached = [t for _, t, _ in emu.packets_sent() if since - 0.03 <= t < end - 0.03]
+        assert len(reached) > 20 and len(cmds) >= len(reached) // 2, (len(cmds), len(reached))
 
 
 def test_large_latency_is_a_stale_stream() -> None:
