@@ -33,7 +33,8 @@ def _spec(out: Path, keep_every: int, steps: int = 900) -> RunSpec:
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory) -> Path:
-    """Batches of 300, a policy kept each time the run passes a multiple of 400."""
+    """Batches of 300, a policy kept each time the run passes a multiple of 400; beside it,
+    a run without ``keep_every`` (in the fixture: under xdist a test may run alone)."""
     out = tmp_path_factory.mktemp("kept") / "a-s0"
     trainer = PPOTrainer(_spec(out, 400))
     weights = {}
@@ -41,6 +42,7 @@ def run(tmp_path_factory) -> Path:
         lambda steps, row: weights.update({steps: copy.deepcopy(trainer.agent.state_dict())})
     )
     torch.save(weights, out.parent / "weights.pt")  # what the agent held after each batch
+    PPOTrainer(_spec(out.parent / "bare-s0", 0, steps=300)).run()  # one that kept nothing
     return out
 
 
@@ -54,8 +56,6 @@ def test_a_run_keeps_its_policy_each_time_it_passes_a_multiple(run: Path) -> Non
         for k, v in weights[n].items():
             assert torch.equal(st["agent"][k], v), k  # the agent as it was then
     assert json.loads((run / "config.json").read_text())["keep_every"] == 400
-    bare = PPOTrainer(_spec(run.parent / "bare-s0", 0, steps=300))
-    bare.run()
     assert kept_policies(run.parent / "bare-s0") == []
 
 
