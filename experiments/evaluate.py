@@ -457,8 +457,7 @@ def evaluate(
 
     torch.set_num_threads(1)  # one observation at a time: threads only add overhead
     env = make_eval_env(run.env, seed, video is not None, width, height)
-    res = EvalResult(str(folder), run.env, deterministic, seed)
-    res.policy_steps = run.policy_steps
+    res = EvalResult(str(folder), run.env, deterministic, seed, policy_steps=run.policy_steps)
     writer: VideoWriter | None = None
     t_start = time.perf_counter()
     try:

@@ -36,10 +36,6 @@ from ppor.finite_json import json_text
 MODES = ("stochastic", "deterministic")
 
 
-def _stamp(folder: Path) -> dict | None:
-    return _file_stamp(folder / "checkpoint.pt")
-
-
 def _file_stamp(path: Path) -> dict | None:
     if not path.is_file():
         return None
@@ -63,7 +59,7 @@ def evaluate_final(folder: Path, episodes: int, seed: int) -> dict[str, list[flo
     """The run's per-episode returns in each mode, or None where it has no ppor checkpoint."""
     from ppor.experiments.evaluate import evaluate
 
-    stamp = _stamp(folder)
+    stamp = _file_stamp(folder / "checkpoint.pt")
     if stamp is None:
         return None
     cache = folder / f"final-eval-{episodes}-{seed}.json"

@@ -316,13 +316,16 @@ def write_report(
     table = summarise(out, variants, seeds, at, threshold, reference, steps, levels)
     md = markdown(table, at)
     if eval_episodes:
-        from ppor.experiments.final_eval import final_markdown, summarise_final
+        from ppor.experiments.final_eval import (
+            final_markdown,
+            kept_markdown,
+            summarise_final,
+            summarise_kept,
+        )
 
         final = summarise_final(out, variants, seeds, table["reference"], eval_episodes, eval_seed)
         table["final_eval"] = final
         md += final_markdown(final)
-        from ppor.experiments.final_eval import kept_markdown, summarise_kept
-
         kept = summarise_kept(out, variants, seeds, at, levels or [], eval_episodes, eval_seed)
         if kept["variants"]:
             table["kept_eval"] = kept
