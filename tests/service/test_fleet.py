@@ -300,6 +300,13 @@ def test_killing_one_actor_of_three_stalls_neither_the_learner_nor_the_others(tm
         watch.wait(
             lambda: watch.get("learner", "iteration", 0) >= iteration + 2, 45, "more iterations"
         )
+        # Two batches of 100 can come from one survivor in 4 s while the other is in a reset
+        # movej (2 s or more, no steps): each is given the same 45 s to step on.
+        watch.wait(
+            lambda: all(watch.get("actor", "steps", 0, pid=a) > steps[a] + 50 for a in steps),
+            45,
+            "both surviving actors stepping",
+        )
         for a in ("a0", "a2"):
             assert watch.get("actor", "steps", 0, pid=a) > steps[a] + 50
             assert state(a) == LIVE
